@@ -1,0 +1,1 @@
+"""Benchmarks that print numbers (latency, accuracy, node)."""

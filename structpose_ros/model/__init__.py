@@ -1,0 +1,1 @@
+"""The structpose network and the differentiable weighted Kabsch alignment."""

@@ -1,0 +1,111 @@
+"""Differentiable weighted Kabsch alignment (the paper's SVD layer).
+
+Given camera-frame points A, scene points B and weights w it finds the rigid (R, T) that
+minimises sum_i w_i |b_i - R a_i - T|^2 (METHOD.md step 8):
+
+    mu_A = sum w a / sum w,  mu_B likewise,  H = (A - mu_A)^T W (B - mu_B)
+    U S V^T = svd(H),  d = det(V U^T),  R = V diag(1, 1, d) U^T,  T = mu_B - R mu_A
+
+(R, T) maps the camera frame into the scene frame (B = R A + T): it is the camera-to-world
+pose, 7-Scenes' convention. Everything runs in float64.
+
+The backward pass of R = V D U^T is written out (``_ProcrustesRotation``) instead of going
+through ``torch.linalg.svd``'s, which divides by s_i^2 - s_j^2 and is infinite for repeated
+singular values. The rotation only depends on sums of *signed* singular values
+sigma = (s1, s2, d s3): with M = V^T G U for the incoming gradient G = dL/dR,
+
+    Y_ij = -(M_ij - M_ji) / (sigma_i + sigma_j)   (i != j),   dL/dH = U Y D V^T,
+
+finite whenever sigma_i + sigma_j != 0, i.e. except for genuinely degenerate inputs
+(rank(H) < 2, or a reflection with s2 = s3), where the rotation itself is undefined; there the
+denominator is softened so the gradient stays finite, and ``ok`` is False.
+"""
+
+from __future__ import annotations
+
+import torch
+
+#: A batch element whose weights sum to at most this is degenerate (no pose).
+MIN_WEIGHT_SUM = 1e-6
+#: A batch element with s2 / s1 below this (points on a line or a single point) is degenerate.
+MIN_SINGULAR_RATIO = 1e-10
+
+
+class _ProcrustesRotation(torch.autograd.Function):
+    """R = V diag(1, 1, det(V U^T)) U^T from H = U S V^T, with a finite backward pass."""
+
+    @staticmethod
+    def forward(ctx, H: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        U, S, Vh = torch.linalg.svd(H)
+        V = Vh.transpose(-1, -2)
+        d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
+        d = torch.where(d == 0, torch.ones_like(d), d)
+        D = torch.ones_like(S)
+        D[..., 2] = d
+        R = V @ torch.diag_embed(D) @ U.transpose(-1, -2)
+        ctx.save_for_backward(U, S, V, D)
+        return R
+
+    @staticmethod
+    def backward(ctx, G: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        U, S, V, D = ctx.saved_tensors
+        sigma = S * D
+        den = sigma.unsqueeze(-1) + sigma.unsqueeze(-2)
+        # Softened 1 / den: exact where |den| >> eps, bounded by 1 / (2 eps) at degeneracy.
+        eps = 1e-12 * S[..., :1].unsqueeze(-1).clamp_min(1e-30)
+        inv = den / (den * den + eps * eps)
+        M = V.transpose(-1, -2) @ G @ U
+        Y = -(M - M.transpose(-1, -2)) * inv
+        Y = Y - torch.diag_embed(torch.diagonal(Y, dim1=-2, dim2=-1))
+        return U @ (Y * D.unsqueeze(-2)) @ V.transpose(-1, -2)
+
+
+def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Camera-to-scene rigid transform from weighted 3D-3D correspondences.
+
+    Args:
+        cam_pts: (B, N, 3) points in the camera optical frame, metres.
+        scene_pts: (B, N, 3) corresponding points in the scene (world) frame, metres.
+        weights: (B, N) non-negative weights (the weighting CNN's sigmoid output).
+
+    Returns:
+        R (B, 3, 3), t (B, 3) in float64 with ``scene = R @ cam + t``, and ``ok`` (B,) bool.
+        Where ``ok`` is False (weights summing to ~0, points collinear or coincident,
+        non-finite input) R and t are NaN, so that nobody can mistake them for a pose; their
+        gradients are zero and every gradient stays finite. Never raises for bad values.
+    """
+    if cam_pts.shape != scene_pts.shape or cam_pts.dim() != 3 or cam_pts.shape[-1] != 3:
+        raise ValueError(f"cam_pts {tuple(cam_pts.shape)} and scene_pts "
+                         f"{tuple(scene_pts.shape)} must both be (B, N, 3)")
+    if weights.shape != cam_pts.shape[:2]:
+        raise ValueError(f"weights {tuple(weights.shape)} must be (B, N) = "
+                         f"{tuple(cam_pts.shape[:2])}")
+    A = cam_pts.double()
+    B = scene_pts.double()
+    w = weights.double()
+    finite = (torch.isfinite(A).all(-1) & torch.isfinite(B).all(-1) & torch.isfinite(w)).all(-1)
+    # Replace non-finite inputs so that no NaN reaches the SVD or the backward pass.
+    A = torch.where(finite[:, None, None], A, torch.zeros_like(A))
+    B = torch.where(finite[:, None, None], B, torch.zeros_like(B))
+    w = torch.where(finite[:, None], w.clamp_min(0.0), torch.zeros_like(w))
+
+    w_sum = w.sum(-1)
+    safe_sum = w_sum.clamp_min(1e-12)
+    mu_A = (w.unsqueeze(-1) * A).sum(1) / safe_sum.unsqueeze(-1)
+    mu_B = (w.unsqueeze(-1) * B).sum(1) / safe_sum.unsqueeze(-1)
+    A_c = A - mu_A.unsqueeze(1)
+    B_c = B - mu_B.unsqueeze(1)
+    H = A_c.transpose(1, 2) @ (w.unsqueeze(-1) * B_c)
+    R = _ProcrustesRotation.apply(H)
+    t = mu_B - (R @ mu_A.unsqueeze(-1)).squeeze(-1)
+
+    with torch.no_grad():
+        S = torch.linalg.svdvals(H)
+        ok = (finite & (w_sum > MIN_WEIGHT_SUM)
+              & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
+              & torch.isfinite(R).flatten(1).all(-1) & torch.isfinite(t).all(-1))
+    nan = torch.full((), float("nan"), dtype=R.dtype, device=R.device)
+    R = torch.where(ok[:, None, None], R, nan)
+    t = torch.where(ok[:, None], t, nan)
+    return R, t, ok

@@ -1,0 +1,47 @@
+"""Shared test set-up: quiet OpenMP spin-waits on the 2-core machines, common paths."""
+
+import os
+from pathlib import Path
+
+# Must be set before torch is imported: on 2 threads OpenMP spin-waits stall tiny ops ~15 ms.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+
+#: The 30 real 7-Scenes frames (read in place; never copied into the repository).
+SAMPLE_DIR = Path(os.environ.get(
+    "STRUCTPOSE_7SCENES_SAMPLE",
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen-sample"))
+
+
+@pytest.fixture
+def sample_dir() -> Path:
+    """The real 7-Scenes sample folder; the test is skipped, with the reason, without it."""
+    if not SAMPLE_DIR.is_dir():
+        pytest.skip(f"7-Scenes sample frames not found at {SAMPLE_DIR} "
+                    "(set STRUCTPOSE_7SCENES_SAMPLE)")
+    return SAMPLE_DIR
+
+
+def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0) -> Path:
+    """Save an untrained (seeded) network as a checkpoint: real file, real loader."""
+    import numpy as np
+    import torch
+
+    from structpose_ros.checkpoint import CameraModel, save_checkpoint
+    from structpose_ros.geometry import resize_intrinsics
+    from structpose_ros.model.config import ModelConfig
+    from structpose_ros.model.network import StructPoseNet
+
+    torch.manual_seed(seed)
+    net = StructPoseNet(ModelConfig(input_width=width, input_height=height))
+    net.set_scene_statistics([0.5, -0.2, 1.0], 2.0)
+    K = resize_intrinsics(np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]]),
+                          (640, 480), (width, height))
+    return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test"})
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path: Path) -> Path:
+    """An untrained 160x120 checkpoint file."""
+    return make_checkpoint(tmp_path / "tiny.pt")

@@ -1,0 +1,53 @@
+"""Network shapes at the three supported input sizes and the depth parametrisation."""
+
+import pytest
+import torch
+
+from structpose_ros.model.config import ModelConfig
+from structpose_ros.model.network import (StructPoseNet, camera_rays, depth_to_proximity,
+                                          proximity_to_depth)
+
+
+@pytest.mark.parametrize("width,height", [(640, 480), (320, 240), (160, 120)])
+def test_network_outputs_at_one_eighth_and_one_sixteenth(width, height):
+    torch.manual_seed(0)
+    net = StructPoseNet(ModelConfig(input_width=width, input_height=height)).eval()
+    K = torch.tensor([[[400.0, 0, width / 2], [0, 400.0, height / 2], [0, 0, 1]]])
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, height, width), K)
+    h, w = height // 8, width // 8
+    assert out.scene_coords.shape == (1, 3, h, w)
+    assert out.depth.shape == out.proximity.shape == out.weights.shape == (1, 1, h, w)
+    assert out.cam_coords.shape == (1, 3, h, w)
+    assert out.proximity_half.shape == (1, 1, -(-height // 16), -(-width // 16))
+    assert out.R.shape == (1, 3, 3) and out.t.shape == (1, 3) and out.ok.shape == (1,)
+    assert ((out.weights >= 0) & (out.weights <= 1)).all()
+
+
+def test_model_config_refuses_sizes_not_divisible_by_8():
+    with pytest.raises(ValueError, match="input_height"):
+        ModelConfig(input_width=640, input_height=484)
+
+
+def test_model_config_round_trips_and_names_unknown_keys():
+    cfg = ModelConfig(input_width=160, input_height=120, scene_kernel=1)
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="bogus"):
+        ModelConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+
+
+def test_proximity_parametrisation_inverts_and_maps_invalid_to_one():
+    a = 2.5
+    d = torch.tensor([0.0, 0.5, 2.5, 10.0])
+    p = depth_to_proximity(d, a)
+    assert p[0] == 1.0 and p[2] == pytest.approx(0.5)
+    torch.testing.assert_close(proximity_to_depth(p, a), d)
+
+
+def test_camera_rays_use_cell_centres_and_principal_point():
+    K = torch.tensor([[[100.0, 0.0, 3.5], [0.0, 200.0, 11.5], [0.0, 0.0, 1.0]]])
+    rays = camera_rays(2, 2, K)
+    # Cell (0, 0) centre is input pixel (3.5, 3.5), so its ray has x = 0.
+    assert rays[0, 0, 0, 0] == 0.0
+    assert rays[0, 1, 1, 0] == pytest.approx(0.0)  # row 1 centre v = 11.5 = cy
+    assert rays[0, 0, 0, 1] == pytest.approx(8 / 100)
