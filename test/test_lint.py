@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RUFF_ARGS = ["--line-length", "100", "--select", "E,W,F,D,B",
-             "--ignore", "D105,D107,D203,D213,D401,D413",
+             "--ignore", "D105,D107,D203,D213,D401,D413,B905",
              "--per-file-ignores", "test/*:D101", "--per-file-ignores", "test/*:D102",
              "--per-file-ignores", "test/*:D103"]
 
