@@ -1,0 +1,1 @@
+"""Baselines evaluated in the same harness: PoseNet-style regression and PnP-RANSAC."""

@@ -1,0 +1,225 @@
+"""``structpose bench accuracy``: structpose against its baselines and ablations, one table.
+
+1. Renders a synthetic scene with a fixed seed (:mod:`structpose_ros.data.synthetic`): four
+   training sequences and one test sequence, each its own hand-held path through the room,
+   and prints how far the test frames lie from the nearest training frame (median position
+   and rotation gap; the benchmark refuses to run below 5 cm / 3 deg).
+2. Trains structpose with the ``cpu`` profile and the PoseNet-style baseline on the same
+   prepared frames with the same wall-clock budget each (structpose: 3/4 geometry stage, 1/4
+   pose stage).
+3. Evaluates on the test sequence: structpose, the uniform-weights ablation, the geometry
+   stage alone (no pose stage), PnP-RANSAC on structpose's scene coordinates and PoseNet,
+   plus structpose on every 8th training frame (how much it overfits), and prints one table
+   with the pass / fail of the claims: structpose's median position and rotation errors at
+   most half of PoseNet's, and learned weights better than uniform on both medians.
+
+Full run: about 80 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
+scene and 45 s per method, a smoke run of the whole harness in under 5 minutes whose numbers
+mean nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+FULL = {"train_frames": 100, "train_sequences": 4, "test_frames": 100, "test_sequences": 1,
+        "image_size": (640, 480), "budget_min": 36.0}
+QUICK = {"train_frames": 24, "train_sequences": 2, "test_frames": 12, "test_sequences": 1,
+         "image_size": (320, 240), "budget_min": 0.75}
+#: Smallest median train-test gap (metres, degrees) the benchmark accepts.
+MIN_GAP = (0.05, 3.0)
+#: Share of the structpose budget given to the geometry stage (the rest: pose stage).
+GEOMETRY_SHARE = 0.75
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``structpose bench accuracy``."""
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke run: tiny scene, 45 s per method (< 5 minutes)")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench-accuracy"),
+                        help="working folder (scene, runs, evaluations; default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="scene and training seed")
+    parser.add_argument("--budget-min", type=float, default=None,
+                        help="training wall clock per method in minutes (default 36, quick 0.75)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    parser.add_argument("--backbone-weights", default="",
+                        help="local torchvision ResNet-34 state dict for both methods' trunks")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+@dataclass
+class Row:
+    """One line of the table."""
+
+    method: str
+    summary: dict
+    train_s: float | None = None
+    epochs: str = ""
+
+
+def _scene(out: Path, seed: int, spec: dict, progress: bool):
+    import numpy as np
+
+    from structpose_ros.data.synthetic import (SyntheticConfig, plan_scene, train_test_gap,
+                                               write_scene)
+
+    w, h = spec["image_size"]
+    f = 525.0 * w / 640.0
+    cfg = SyntheticConfig(seed=seed, train_frames=spec["train_frames"],
+                          test_frames=spec["test_frames"],
+                          train_sequences=spec["train_sequences"],
+                          test_sequences=spec["test_sequences"], image_size=(w, h),
+                          color_K=(f, f, (w - 1) / 2.0, (h - 1) / 2.0))
+    plan = plan_scene(cfg)
+    train = np.concatenate([plan.poses[s] for s in plan.train])
+    test = np.concatenate([plan.poses[s] for s in plan.test])
+    gap = train_test_gap(train, test)
+    marker = out / "scene" / "bench-config.json"
+    wanted = json.dumps({"seed": seed, **{k: list(v) if isinstance(v, tuple) else v
+                                          for k, v in spec.items() if k != "budget_min"}})
+    if not (marker.is_file() and marker.read_text() == wanted):
+        shutil.rmtree(out / "scene", ignore_errors=True)
+        write_scene(out / "scene", cfg, progress=progress)
+        marker.write_text(wanted)
+    return out / "scene", gap, len(train), len(test)
+
+
+def _table(rows: list[Row]) -> str:
+    head = (f"{'method':<34} {'median m':>9} {'median deg':>10} {'5cm/5deg':>8} "
+            f"{'10cm/10deg':>10} {'mean m':>8} {'mean deg':>8} {'rho(q,err)':>10} "
+            f"{'sc err m':>8} {'corr m':>7} {'train':>10}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        s = r.summary
+        fa = s.get("failure_awareness")
+        rho = f"{fa['spearman_quality_position']:+.2f}" if fa else "-"
+        dg = s.get("diagnostics", {})
+        sc = dg.get("scene_coord_error_median_m", float("nan"))
+        corr = dg.get("gt_endpoint_error_weighted_m", float("nan"))
+        train = f"{r.train_s / 60:.1f} min" if r.train_s is not None else ""
+        lines.append(f"{r.method:<34} {s['median_position_m']:>9.3f} "
+                     f"{s['median_rotation_deg']:>10.2f} {100 * s['within_5cm_5deg']:>7.1f}% "
+                     f"{100 * s['within_10cm_10deg']:>9.1f}% {s['mean_position_m']:>8.3f} "
+                     f"{s['mean_rotation_deg']:>8.2f} {rho:>10} {sc:>8.3f} {corr:>7.3f} "
+                     f"{train:>10}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark and print its table."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    from structpose_ros.baselines.posenet import PoseNetEstimator, train_posenet
+    from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
+    from structpose_ros.evaluation.evaluate import (jsonable, evaluate, format_summary,
+                                                    write_outputs)
+    from structpose_ros.evaluation.plots import cumulative_error_plot
+    from structpose_ros.inference import select_device
+    from structpose_ros.training.config import profile
+    from structpose_ros.training.dataset import TrainingData
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+    from structpose_ros.training.trainer import Trainer
+
+    t_start = time.perf_counter()
+    spec = QUICK if args.quick else FULL
+    budget_s = 60.0 * (args.budget_min if args.budget_min is not None else spec["budget_min"])
+    progress = not args.no_progress
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    device = select_device(args.device, log=print)
+    print(f"structpose bench accuracy{' --quick' if args.quick else ''}: {out}, "
+          f"{budget_s / 60:.1f} min training per method, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads")
+    scene, gap, n_train, n_test = _scene(out, args.seed, spec, progress)
+    print(f"scene {scene}: {n_train} training / {n_test} test frames; test frames lie a median "
+          f"{gap[0]:.3f} m / {gap[1]:.1f} deg from the nearest training frame")
+    if gap[0] < MIN_GAP[0] or gap[1] < MIN_GAP[1]:
+        print(f"benchmark invalid: the gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
+        return 1
+    config = profile("cpu").replace(
+        seed=args.seed, backbone_weights=args.backbone_weights,
+        stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
+        stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
+    data = TrainingData(FrameSource(scene, SourceConfig(split="train")), config.input_size,
+                        progress=progress)
+    run_dir = out / "structpose"
+    shutil.rmtree(run_dir, ignore_errors=True)
+    t0 = time.perf_counter()
+    result = Trainer(config, data, run_dir, device, progress=progress,
+                     provenance={"source": str(scene), "bench": "accuracy"}).run()
+    structpose_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    posenet_path = train_posenet(config, data, out / "posenet" / "posenet.pt", device,
+                                 time_budget_s=budget_s, progress=progress)
+    posenet_s = time.perf_counter() - t0
+    dev = str(device)
+    test = SourceConfig(split="test")
+    estimators = [
+        ("structpose", StructposeEstimator(result.model_path, dev), False, "structpose"),
+        ("structpose, uniform weights", StructposeEstimator(result.model_path, dev, True),
+         True, "uniform"),
+        ("structpose, geometry stage only", StructposeEstimator(result.geometry_path, dev),
+         False, "geometry-only"),
+        ("PnP-RANSAC on structpose coords", PnPEstimator(result.model_path, dev), False, "pnp"),
+        ("PoseNet (Kendall)", PoseNetEstimator(posenet_path, dev), False, "posenet"),
+    ]
+    rows: list[Row] = []
+    curves = {}
+    summaries = {}
+    for label, est, uniform, key in estimators:
+        est.name = label
+        res = evaluate(est, FrameSource(scene, test), progress=progress, uniform_weights=uniform)
+        write_outputs(res, out / "eval" / key)
+        train_s = structpose_s if key == "structpose" else (posenet_s if key == "posenet"
+                                                             else None)
+        rows.append(Row(label, res.summary, train_s))
+        curves[label] = (res.position_errors, res.rotation_errors)
+        summaries[key] = res.summary
+    train_eval = evaluate(StructposeEstimator(result.model_path, dev, name="structpose on "
+                                              "training frames (1/8)"),
+                          FrameSource(scene, SourceConfig(split="train", frame_step=8)),
+                          progress=progress)
+    rows.append(Row(train_eval.name, train_eval.summary))
+    summaries["structpose-train-frames"] = train_eval.summary
+    cumulative_error_plot(curves, out / "cumulative_errors.png", title="bench accuracy")
+    sp, pn, un = summaries["structpose"], summaries["posenet"], summaries["uniform"]
+    checks = {
+        "structpose median position <= 1/2 PoseNet's":
+            sp["median_position_m"] <= 0.5 * pn["median_position_m"],
+        "structpose median rotation <= 1/2 PoseNet's":
+            sp["median_rotation_deg"] <= 0.5 * pn["median_rotation_deg"],
+        "learned weights beat uniform (median position)":
+            sp["median_position_m"] < un["median_position_m"],
+        "learned weights beat uniform (median rotation)":
+            sp["median_rotation_deg"] < un["median_rotation_deg"],
+    }
+    table = _table(rows)
+    lines = [f"scene: seed {args.seed}, {n_train} train / {n_test} test frames, gap "
+             f"{gap[0]:.3f} m / {gap[1]:.1f} deg (median test-to-nearest-train)",
+             f"training: cpu profile, {budget_s / 60:.1f} min each; structpose "
+             f"{result.epochs} epochs per stage, device {dev}",
+             "", table, ""]
+    lines += [f"  [{'PASS' if ok else 'FAIL'}] {name}" for name, ok in checks.items()]
+    lines += ["", "columns: sc err = median scene-coordinate error over valid cells; corr = "
+              "weighted correspondence error |R_gt p + t_gt - s| under the true pose; "
+              "rho = Spearman of quality with position error",
+              f"total {(time.perf_counter() - t_start) / 60:.1f} min"]
+    text = "\n".join(lines)
+    (out / "table.txt").write_text(text + "\n")
+    (out / "results.json").write_text(json.dumps(jsonable(
+        {"gap": {"position_m": gap[0], "rotation_deg": gap[1]}, "budget_s": budget_s,
+         "checks": checks, "summaries": summaries,
+         "train_seconds": {"structpose": structpose_s, "posenet": posenet_s}}),
+        indent=2) + "\n")
+    print()
+    print(format_summary(sp))
+    print()
+    print(text)
+    return 0

@@ -1,0 +1,1 @@
+"""Evaluation: pose and depth metrics, failure awareness, plots, the evaluate CLI."""

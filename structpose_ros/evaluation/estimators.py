@@ -1,0 +1,94 @@
+"""Pose estimators with one calling convention, so every method runs in the same harness.
+
+An estimator is called with an RGB image and its K (any size) and returns an
+:class:`Estimate`: camera-to-world pose, success, a quality figure (higher = more
+trustworthy, NaN when the method has none) and, where the method has them, its 1/8 maps
+for the example figures and per-stage diagnostics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from structpose_ros.baselines.pnp import PnPConfig, pnp_ransac_pose
+from structpose_ros.checkpoint import Checkpoint
+from structpose_ros.inference import Relocalizer
+
+
+@dataclass
+class Estimate:
+    """One method's answer for one frame.
+
+    ``maps`` (1/8 grid, when available): ``depth_m`` (h, w), ``scene_coords`` (h, w, 3),
+    ``cam_coords`` (h, w, 3), ``weights`` (h, w), ``endpoint_error_m`` (h, w).
+    """
+
+    pose_cam_to_world: np.ndarray
+    ok: bool
+    quality: float
+    K_input: np.ndarray | None = None
+    maps: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class Estimator(Protocol):
+    """What :func:`structpose_ros.evaluation.evaluate.evaluate` runs."""
+
+    name: str
+    input_size: tuple[int, int]
+
+    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:  # noqa: D102
+        ...
+
+
+def _maps(pred) -> dict[str, np.ndarray]:
+    return {"depth_m": pred.depth_m, "scene_coords": pred.scene_coords,
+            "cam_coords": pred.cam_coords, "weights": pred.weights,
+            "endpoint_error_m": pred.endpoint_error_m}
+
+
+class StructposeEstimator:
+    """The structpose model through :class:`Relocalizer` (the runtime path).
+
+    ``uniform_weights`` runs the no-weighting ablation (all weights 1).
+    """
+
+    def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
+                 uniform_weights: bool = False, name: str | None = None) -> None:
+        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
+        self.uniform_weights = uniform_weights
+        self.name = name or ("structpose (uniform weights)" if uniform_weights else "structpose")
+        self.input_size = self.reloc.input_size
+
+    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
+        """Predict one frame."""
+        pred = self.reloc.predict(rgb, K, uniform_weights=self.uniform_weights)
+        return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
+                        _maps(pred))
+
+
+class PnPEstimator:
+    """PnP-RANSAC on the structpose model's predicted scene coordinates (quality: inlier share)."""
+
+    def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
+                 config: PnPConfig | None = None, name: str = "PnP-RANSAC") -> None:
+        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
+        self.config = config or PnPConfig()
+        self.name = name
+        self.input_size = self.reloc.input_size
+
+    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
+        """Predict one frame."""
+        pred = self.reloc.predict(rgb, K)
+        res = pnp_ransac_pose(pred.scene_coords, pred.K_input, self.input_size[0], self.config)
+        maps = _maps(pred)
+        if res.ok:
+            pose = res.pose_cam_to_world
+            maps["endpoint_error_m"] = np.linalg.norm(
+                pred.cam_coords @ pose[:3, :3].T + pose[:3, 3] - pred.scene_coords,
+                axis=-1).astype(np.float32)
+        return Estimate(res.pose_cam_to_world, res.ok, res.inlier_ratio if res.ok else 0.0,
+                        pred.K_input, maps)

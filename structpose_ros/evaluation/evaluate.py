@@ -1,0 +1,279 @@
+"""Run an estimator over the frames of a scene or bag and compute what the paper reports.
+
+Per frame (``frames.csv``): position / rotation error, quality figure, time, depth accuracy
+against the block-median depth of the frame's own full-resolution depth on the model's 1/8
+grid (:mod:`structpose_ros.training.targets`), and per-stage diagnostics:
+
+* ``scene_coord_error_median_m``: median |s_i - s_i^gt| over cells with valid depth (the
+  scene-coordinate head alone);
+* ``gt_endpoint_error_median_m``: median |R_gt p_i + t_gt - s_i| over all cells - how far
+  the predicted camera point and scene point of a cell disagree under the *true* pose, i.e.
+  the correspondence error Kabsch has to cope with (depth and scene head together);
+* ``gt_endpoint_error_weighted_m``: the same, weighted by the weights used (learned or
+  uniform): below the median when the weights favour good correspondences;
+* ``oracle_depth_position_error_m`` / ``oracle_scene_position_error_m``: position error of
+  the weighted Kabsch pose when the camera points come from the true depth (only the scene
+  coordinates predicted), or the scene points are the true ones (only the depth predicted),
+  over the cells with valid depth - which branch limits the pose.
+
+Summary (``summary.json``, printed): medians, 5 cm / 5 deg and 10 cm / 10 deg shares, means,
+depth accuracy, the failure-awareness table (:func:`structpose_ros.evaluation.metrics.
+failure_awareness`) and the diagnostics' medians over frames. Figures: ``cumulative_errors.png``
+and ``examples.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from structpose_ros.evaluation import metrics as mt
+from structpose_ros.evaluation.estimators import Estimator
+from structpose_ros.evaluation.plots import ExampleFrame, cumulative_error_plot, example_grid
+from structpose_ros.geometry import (output_intrinsics, pose_errors, resize_intrinsics,
+                                     rotation_to_quaternion, unproject)
+from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.training import targets as tg
+from structpose_ros.training.dataset import resize_rgb
+from structpose_ros.training.sources import FrameSource
+
+FRAME_COLUMNS = ["frame", "stamp_ns", "ok", "position_error_m", "rotation_error_deg", "quality",
+                 "time_s", "depth_mae_m", "depth_within_0.125m", "depth_within_0.25m",
+                 "depth_within_0.5m", "scene_coord_error_median_m", "gt_endpoint_error_median_m",
+                 "gt_endpoint_error_weighted_m", "oracle_depth_position_error_m",
+                 "oracle_scene_position_error_m", "est_x", "est_y", "est_z", "est_qx", "est_qy",
+                 "est_qz", "est_qw", "gt_x", "gt_y", "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw"]
+#: Largest width of the images kept for the example figure (pixels).
+EXAMPLE_WIDTH = 320
+
+
+@dataclass
+class EvaluationResult:
+    """Per-frame rows, the summary, and material for the example figure."""
+
+    name: str
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any]
+    examples: list[ExampleFrame] = field(default_factory=list)
+
+    @property
+    def position_errors(self) -> np.ndarray:
+        """(n,) metres, inf for failed frames."""
+        return np.array([r["position_error_m"] for r in self.rows], dtype=float)
+
+    @property
+    def rotation_errors(self) -> np.ndarray:
+        """(n,) degrees, inf for failed frames."""
+        return np.array([r["rotation_error_deg"] for r in self.rows], dtype=float)
+
+
+def _pose_fields(prefix: str, pose: np.ndarray | None) -> dict[str, float]:
+    if pose is None or not np.all(np.isfinite(pose)):
+        return {f"{prefix}_{k}": float("nan") for k in ("x", "y", "z", "qx", "qy", "qz", "qw")}
+    q = rotation_to_quaternion(pose[:3, :3])
+    return {f"{prefix}_x": pose[0, 3], f"{prefix}_y": pose[1, 3], f"{prefix}_z": pose[2, 3],
+            f"{prefix}_qx": q[0], f"{prefix}_qy": q[1], f"{prefix}_qz": q[2], f"{prefix}_qw": q[3]}
+
+
+def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
+             uniform_weights: bool = False) -> EvaluationResult:
+    """Run ``estimator`` on every frame of ``source`` (which must have poses).
+
+    ``uniform_weights`` tells the diagnostics that the estimator aligned with w = 1.
+    """
+    rows: list[dict[str, Any]] = []
+    material: list[ExampleFrame] = []
+    depth_acc = mt.DepthAccumulator()
+    size = tuple(estimator.input_size)
+    bar = tqdm(desc=f"evaluate {estimator.name}", unit="frame", disable=not progress,
+               total=len(source) if source.random_access else None)
+    for frame in source:
+        if frame.pose_cam_to_world is None:
+            continue
+        gt = frame.pose_cam_to_world
+        t0 = time.perf_counter()
+        est = estimator(frame.rgb, frame.K)
+        dt = time.perf_counter() - t0
+        if est.ok:
+            pos, rot = (float(v) for v in pose_errors(est.pose_cam_to_world, gt))
+        else:
+            pos, rot = math.inf, math.inf
+        row: dict[str, Any] = {"frame": frame.name, "stamp_ns": frame.stamp_ns, "ok": est.ok,
+                               "position_error_m": pos, "rotation_error_deg": rot,
+                               "quality": est.quality, "time_s": dt}
+        maps = est.maps
+        if maps:
+            h0, w0 = frame.rgb.shape[:2]
+            K_in = est.K_input if est.K_input is not None else resize_intrinsics(
+                frame.K, (w0, h0), size)
+            cam, scene = maps["cam_coords"].astype(float), maps["scene_coords"].astype(float)
+            e_gt = np.linalg.norm(cam @ gt[:3, :3].T + gt[:3, 3] - scene, axis=-1)
+            w = np.ones_like(e_gt) if uniform_weights else maps["weights"].astype(float)
+            row["gt_endpoint_error_median_m"] = float(np.median(e_gt))
+            row["gt_endpoint_error_weighted_m"] = float((w * e_gt).sum() / max(w.sum(), 1e-12))
+            if frame.depth_m is not None:
+                d8 = tg.block_median_depth(frame.depth_m, size, tg.STRIDE)
+                row.update(depth_acc.add(maps["depth_m"], d8))
+                row.pop("depth_cells", None)
+                s_gt, valid = tg.scene_coordinate_targets(d8, gt, K_in)
+                if valid.any():
+                    row["scene_coord_error_median_m"] = float(np.median(
+                        np.linalg.norm(scene[valid] - s_gt[valid], axis=-1)))
+                    cam_gt = unproject(d8, output_intrinsics(K_in, tg.STRIDE))
+                    row["oracle_depth_position_error_m"] = _kabsch_position_error(
+                        cam_gt[valid], scene[valid], w[valid], gt)
+                    row["oracle_scene_position_error_m"] = _kabsch_position_error(
+                        cam[valid], s_gt[valid].astype(float), w[valid], gt)
+            small = resize_rgb(frame.rgb, size)
+            if small.shape[1] > EXAMPLE_WIDTH:
+                small = resize_rgb(small, (EXAMPLE_WIDTH, EXAMPLE_WIDTH * small.shape[0]
+                                           // small.shape[1]))
+            material.append(ExampleFrame(frame.name, small, maps["depth_m"],
+                                         maps["scene_coords"],
+                                         np.ones_like(maps["weights"]) if uniform_weights
+                                         else maps["weights"], maps["endpoint_error_m"], pos,
+                                         rot))
+        row.update(_pose_fields("est", est.pose_cam_to_world if est.ok else None))
+        row.update(_pose_fields("gt", gt))
+        rows.append(row)
+        bar.update()
+        bar.set_postfix(pos=f"{pos:.3f}", rot=f"{rot:.2f}")
+    bar.close()
+    if not rows:
+        raise ValueError(f"{source.describe()}: no frames with a ground-truth pose to evaluate")
+    result = EvaluationResult(estimator.name, rows, {}, material)
+    result.summary = summarise(result, depth_acc, source.describe())
+    return result
+
+
+def _kabsch_position_error(cam: np.ndarray, scene: np.ndarray, weights: np.ndarray,
+                           gt: np.ndarray) -> float:
+    """Position error (m) of the weighted Kabsch pose of (N, 3) correspondences; inf if none."""
+    R, t, ok = weighted_kabsch(torch.from_numpy(cam)[None], torch.from_numpy(scene)[None],
+                               torch.from_numpy(weights)[None])
+    if not bool(ok[0]):
+        return math.inf
+    return float(np.linalg.norm(t[0].numpy() - gt[:3, 3]))
+
+
+def _median_of(rows: list[dict[str, Any]], key: str) -> float:
+    vals = [r[key] for r in rows if key in r and np.isfinite(r[key])]
+    return float(np.median(vals)) if vals else float("nan")
+
+
+def summarise(result: EvaluationResult, depth_acc: mt.DepthAccumulator | None = None,
+              source: str = "") -> dict[str, Any]:
+    """The summary dictionary of an evaluation (see the module docstring)."""
+    rows = result.rows
+    ok = np.array([r["ok"] for r in rows], bool)
+    pos, rot = result.position_errors, result.rotation_errors
+    summary: dict[str, Any] = {"method": result.name, "source": source}
+    summary.update(mt.pose_summary(pos, rot, ok))
+    quality = np.array([r["quality"] for r in rows], dtype=float)
+    if np.any(np.isfinite(quality)):
+        summary["failure_awareness"] = mt.failure_awareness(quality, pos, rot)
+    if depth_acc is not None and depth_acc.errors:
+        summary["depth"] = depth_acc.summary()
+    summary["diagnostics"] = {k: _median_of(rows, k) for k in (
+        "scene_coord_error_median_m", "gt_endpoint_error_median_m",
+        "gt_endpoint_error_weighted_m", "oracle_depth_position_error_m",
+        "oracle_scene_position_error_m", "time_s")}
+    return summary
+
+
+def select_examples(result: EvaluationResult, count: int = 4) -> list[ExampleFrame]:
+    """``count`` frames spread over the error range: best, evenly spaced quantiles, worst."""
+    if not result.examples:
+        return []
+    errors = np.array([e.position_error_m for e in result.examples])
+    order = np.argsort(errors, kind="mergesort")
+    picks = np.unique(np.round(np.linspace(0, len(order) - 1, min(count, len(order))))
+                      .astype(int))
+    return [result.examples[order[i]] for i in picks]
+
+
+def _cell(v: Any) -> Any:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    if v is None:
+        return ""
+    return v
+
+
+def write_outputs(result: EvaluationResult, out_dir: str | Path, examples: int = 4
+                  ) -> dict[str, Path]:
+    """Write ``frames.csv``, ``summary.json``, ``cumulative_errors.png``, ``examples.png``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"frames": out / "frames.csv", "summary": out / "summary.json"}
+    with open(paths["frames"], "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(FRAME_COLUMNS)
+        for r in result.rows:
+            writer.writerow([_cell(r.get(c, float("nan"))) for c in FRAME_COLUMNS])
+    paths["summary"].write_text(json.dumps(jsonable(result.summary), indent=2) + "\n")
+    paths["cumulative"] = cumulative_error_plot(
+        {result.name: (result.position_errors, result.rotation_errors)},
+        out / "cumulative_errors.png", title=result.name)
+    chosen = select_examples(result, examples)
+    if chosen:
+        paths["examples"] = example_grid(chosen, out / "examples.png")
+    return paths
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` with numpy scalars made plain and non-finite floats made None (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The summary as printable lines."""
+    lines = [f"{s['method']}: {s['frames']} frames ({s['failed']} without a pose)",
+             f"  median error        {s['median_position_m']:.3f} m, "
+             f"{s['median_rotation_deg']:.2f} deg",
+             f"  within 5 cm / 5 deg {100 * s['within_5cm_5deg']:.1f} %;  10 cm / 10 deg "
+             f"{100 * s['within_10cm_10deg']:.1f} %",
+             f"  mean error          {s['mean_position_m']:.3f} m, "
+             f"{s['mean_rotation_deg']:.2f} deg"]
+    d = s.get("depth")
+    if d:
+        lines.append(f"  depth               MAE {d['depth_mae_m']:.3f} m; within 0.125 / 0.25 / "
+                     f"0.5 m: {100 * d['depth_within_0.125m']:.1f} / "
+                     f"{100 * d['depth_within_0.25m']:.1f} / {100 * d['depth_within_0.5m']:.1f} %")
+    fa = s.get("failure_awareness")
+    if fa:
+        lines.append(f"  quality vs error    Spearman {fa['spearman_quality_position']:+.2f} "
+                     f"(position), {fa['spearman_quality_rotation']:+.2f} (rotation)")
+        for r in fa["refusal"]:
+            lines.append(f"    refuse worst {100 * r['refused']:3.0f} %: {r['kept']:4d} kept, "
+                         f"median {r['median_position_m']:.3f} m, p90 "
+                         f"{r['p90_position_m']:.3f} m, median {r['median_rotation_deg']:.2f} deg")
+    dg = s.get("diagnostics", {})
+    if dg:
+        lines.append(f"  diagnostics         scene-coord error "
+                     f"{dg['scene_coord_error_median_m']:.3f} m; correspondence error under "
+                     f"true pose "
+                     f"{dg['gt_endpoint_error_median_m']:.3f} m median, "
+                     f"{dg['gt_endpoint_error_weighted_m']:.3f} m weighted")
+        lines.append(f"                      median position error with true depth "
+                     f"{dg['oracle_depth_position_error_m']:.3f} m, with true scene coordinates "
+                     f"{dg['oracle_scene_position_error_m']:.3f} m; "
+                     f"{1e3 * dg['time_s']:.0f} ms/frame")
+    return "\n".join(lines)

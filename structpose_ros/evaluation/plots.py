@@ -1,0 +1,114 @@
+"""Evaluation figures (PNG, matplotlib's Agg backend, no display needed).
+
+* :func:`cumulative_error_plot`: the paper's cumulative histograms of position error
+  (truncated at 1 m) and rotation error (truncated at 25 degrees), one curve per method.
+* :func:`example_grid`: example frames like the paper's qualitative figures - image,
+  predicted depth, scene coordinates (x, y, z as red, green, blue), weights and endpoint error
+  |R p_i + T - s_i| clamped at 1 m; brighter means higher in every panel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from structpose_ros.evaluation.metrics import cumulative_curve  # noqa: E402
+
+POSITION_LIMIT_M = 1.0
+ROTATION_LIMIT_DEG = 25.0
+ENDPOINT_CLAMP_M = 1.0
+
+
+def cumulative_error_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
+                          title: str = "") -> Path:
+    """Write the cumulative position / rotation error plot; ``curves`` name -> (pos, rot)."""
+    path = Path(path)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, (pos, rot) in curves.items():
+        for ax, err, limit in ((axes[0], pos, POSITION_LIMIT_M),
+                               (axes[1], rot, ROTATION_LIMIT_DEG)):
+            x, y = cumulative_curve(err, limit)
+            ax.plot(x, 100 * y, label=name)
+    axes[0].set_xlabel("position error (m)")
+    axes[1].set_xlabel("rotation error (degrees)")
+    for ax, limit in zip(axes, (POSITION_LIMIT_M, ROTATION_LIMIT_DEG), strict=True):
+        ax.set_xlim(0, limit)
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("frames within (%)")
+        ax.grid(alpha=0.3)
+    axes[1].legend(loc="lower right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass
+class ExampleFrame:
+    """What one row of the example grid shows (maps on the 1/8 grid)."""
+
+    name: str
+    rgb: np.ndarray               # (H, W, 3) uint8, any size
+    depth_m: np.ndarray           # (h, w)
+    scene_coords: np.ndarray      # (h, w, 3) world metres
+    weights: np.ndarray           # (h, w) in [0, 1]
+    endpoint_error_m: np.ndarray  # (h, w), NaN when the frame has no pose
+    position_error_m: float
+    rotation_error_deg: float
+
+
+def example_grid(examples: list[ExampleFrame], path: str | Path,
+                 scene_range: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
+    """Write the grid of example frames (one row each) to ``path``.
+
+    Scene coordinates are normalised per axis to ``scene_range`` (low, high world corners;
+    default the 2nd-98th percentiles over the shown frames); depth to [0, the largest
+    shown]; endpoint error to [0, 1 m].
+    """
+    path = Path(path)
+    cols = ("image", "depth (m)", "scene coordinates", "weights", "endpoint error (m)")
+    fig, axes = plt.subplots(len(examples), len(cols), figsize=(3.0 * len(cols),
+                                                                2.4 * len(examples) + 0.4),
+                             squeeze=False)
+    if scene_range is None:
+        allpts = np.concatenate([e.scene_coords.reshape(-1, 3) for e in examples])
+        allpts = allpts[np.all(np.isfinite(allpts), axis=1)]
+        lo, hi = (np.percentile(allpts, [2, 98], axis=0) if len(allpts)
+                  else (np.zeros(3), np.ones(3)))
+    else:
+        lo, hi = scene_range
+    dmax = max(float(np.nanmax(e.depth_m)) for e in examples) or 1.0
+    for row, ex in zip(axes, examples, strict=True):
+        rgb_sc = np.clip((ex.scene_coords - lo) / np.maximum(hi - lo, 1e-6), 0, 1)
+        panels = [
+            (ex.rgb, {}),
+            (ex.depth_m, {"cmap": "gray", "vmin": 0, "vmax": dmax}),
+            (np.nan_to_num(rgb_sc), {}),
+            (ex.weights, {"cmap": "gray", "vmin": 0, "vmax": 1}),
+            (np.clip(np.nan_to_num(ex.endpoint_error_m, nan=ENDPOINT_CLAMP_M), 0,
+                     ENDPOINT_CLAMP_M), {"cmap": "gray", "vmin": 0, "vmax": ENDPOINT_CLAMP_M}),
+        ]
+        for ax, (img, kw) in zip(row, panels, strict=True):
+            im = ax.imshow(img, interpolation="nearest", **kw)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if "cmap" in kw:
+                fig.colorbar(im, ax=ax, fraction=0.035, pad=0.02)
+        row[0].set_ylabel(f"{ex.name}\n{ex.position_error_m:.3f} m, "
+                          f"{ex.rotation_error_deg:.2f} deg", fontsize=8)
+    for ax, title in zip(axes[0], cols, strict=True):
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,1 @@
+"""Training: the paper's geometry and pose stages, their data, targets, losses and CLI."""

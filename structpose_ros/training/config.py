@@ -1,0 +1,319 @@
+"""Training configuration: one dataclass, three named profiles, YAML files and flag overrides.
+
+Precedence, lowest first: the :class:`TrainConfig` defaults (the paper's numbers), the chosen
+profile (``paper``, ``cpu``, ``demo``; :data:`PROFILES`), a YAML file of field values, then
+command-line flags (one per field, ``--stage1-epochs 30``). :data:`PROFILES` is the single
+source of truth; ``config/train_profiles.yaml`` in the repository is generated from it
+(``structpose train --write-profiles config/train_profiles.yaml``) and a test keeps the two
+equal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SCHEDULES = ("constant", "step", "cosine")
+
+
+class ConfigError(ValueError):
+    """A training configuration value or file that cannot be used; the text names it."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every number of a training run (units in the field comments).
+
+    Stage 1 (geometry) minimises L_geom = |C - C^|_1 + |D - D^|_1 + alpha |D_1/2 - D^_1/2|_1
+    on mean-centred scene coordinates (metres) and proximity depth; stage 2 (pose) minimises
+    L_pose = |R - R^|_1 + |T - T^|_1 with the weighting CNN at ``stage2_lr_weights`` and every
+    other parameter at ``stage2_lr_other``, BatchNorm statistics frozen (METHOD.md).
+    """
+
+    #: Network input size in pixels (multiples of 8); images and K are resized to it.
+    input_width: int = 640
+    input_height: int = 480
+    #: Kernel size of the scene-coordinate head's hidden convolutions (METHOD.md step 3).
+    scene_kernel: int = 3
+    #: Seeds the initial weights, the frame order and the augmentation.
+    seed: int = 0
+    #: Images per optimiser step (the paper does not state its batch size).
+    batch_size: int = 4
+    #: DataLoader worker processes (0: load in the training process).
+    workers: int = 0
+    # -- stage 1: geometry --------------------------------------------------------------
+    stage1_epochs: int = 50
+    stage1_lr: float = 1e-4
+    #: ``step`` (x stage1_lr_gamma every stage1_lr_step_epochs), ``cosine`` or ``constant``.
+    stage1_schedule: str = "step"
+    stage1_lr_step_epochs: int = 20
+    stage1_lr_gamma: float = 0.1
+    #: Weight of the half-resolution (1/16) depth term.
+    alpha_half_depth: float = 0.5
+    #: Ablation: count only cells with valid depth in L_geom (the paper trains without a mask).
+    mask_loss: bool = False
+    #: Wall-clock limit of stage 1 in seconds (0: none). With a limit the learning-rate
+    #: schedule follows max(epoch progress, time progress), so a run is not bit-reproducible.
+    stage1_time_budget_s: float = 0.0
+    # -- stage 2: pose ------------------------------------------------------------------
+    stage2_epochs: int = 10
+    stage2_lr_weights: float = 1e-3
+    stage2_lr_other: float = 1e-6
+    stage2_schedule: str = "constant"
+    stage2_time_budget_s: float = 0.0
+    # -- optimiser -------------------------------------------------------------------------
+    weight_decay: float = 0.0
+    #: Clip the gradient norm to this (0: no clipping).
+    grad_clip_norm: float = 0.0
+    #: Cosine schedules decay to this fraction of the base learning rate.
+    cosine_floor: float = 0.01
+    # -- augmentation (training frames only) ------------------------------------------------
+    #: Photometric jitter: factors drawn uniformly from [1 - x, 1 + x] (0 disables).
+    jitter_brightness: float = 0.0
+    jitter_contrast: float = 0.0
+    jitter_saturation: float = 0.0
+    #: Largest image shift in input pixels, a multiple of 8 (0 disables); the principal point
+    #: moves with the image so every target stays exact.
+    shift_max_px: int = 0
+    #: Apply the shift augmentation in stage 2 as well.
+    shift_stage2: bool = True
+    # -- bookkeeping --------------------------------------------------------------------------
+    #: Epoch checkpoints (with optimiser state) kept in OUT_DIR/checkpoints (0: all).
+    keep_checkpoints: int = 2
+    #: Prepare every training frame once and keep it in memory (needed for bags); False reads
+    #: scene folders frame by frame each epoch (for scenes too large for memory).
+    cache_frames: bool = True
+    #: Local torchvision ResNet-34 state dict (e.g. ImageNet) for the trunk; "" = random init.
+    backbone_weights: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("input_width", "input_height"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0 or value % 8:
+                raise ConfigError(f"TrainConfig.{name} must be a positive multiple of 8, "
+                                  f"got {value!r}")
+        positive = ("batch_size", "stage1_lr_step_epochs")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        non_negative = ("workers", "stage1_epochs", "stage2_epochs", "stage1_lr",
+                        "stage2_lr_weights", "stage2_lr_other", "alpha_half_depth",
+                        "stage1_time_budget_s", "stage2_time_budget_s", "weight_decay",
+                        "grad_clip_norm", "cosine_floor",
+                        "jitter_brightness", "jitter_contrast", "jitter_saturation",
+                        "shift_max_px", "keep_checkpoints")
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("stage1_schedule", "stage2_schedule"):
+            if getattr(self, name) not in SCHEDULES:
+                raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
+                                  f"got {getattr(self, name)!r}")
+        if self.shift_max_px % 8:
+            raise ConfigError(f"TrainConfig.shift_max_px must be a multiple of 8 (the output "
+                              f"stride), got {self.shift_max_px}")
+        for name in ("jitter_brightness", "jitter_contrast", "jitter_saturation"):
+            if getattr(self, name) >= 1:
+                raise ConfigError(f"TrainConfig.{name} must be < 1, got {getattr(self, name)}")
+        if self.scene_kernel % 2 != 1:
+            raise ConfigError(f"TrainConfig.scene_kernel must be odd, got {self.scene_kernel}")
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(width, height) of the network input in pixels."""
+        return self.input_width, self.input_height
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of every field (for checkpoints, YAML and printing)."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """Copy with fields replaced (validated like the constructor)."""
+        return from_dict({**self.to_dict(), **changes}, "TrainConfig.replace")
+
+    def describe(self) -> str:
+        """One ``name = value`` line per field, for the start of a run."""
+        return "\n".join(f"  {k} = {v!r}" for k, v in self.to_dict().items())
+
+
+#: The named profiles as overrides of the :class:`TrainConfig` defaults.
+#:
+#: ``paper``: the paper's schedule at 640x480 (50 + 10 epochs, step decay, no augmentation).
+#: ``cpu``: 160x120 (a 20x15 grid of 300 correspondences), batch 8, Adam 3e-4 with cosine
+#: decay, photometric jitter and shifts of up to 24 px; 30 + 10 epochs, about 60 s per epoch
+#: of 400 frames on 2 cores (~40 min for such a scene).
+#: ``demo``: the ``cpu`` recipe cut to 3 + 1 minutes of wall clock, whatever the scene size.
+PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {
+        "input_width": 160, "input_height": 120, "batch_size": 8,
+        "stage1_epochs": 30, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
+        "stage2_epochs": 10, "stage2_schedule": "cosine",
+        "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
+        "shift_max_px": 24,
+    },
+    "demo": {
+        "input_width": 160, "input_height": 120, "batch_size": 8,
+        "stage1_epochs": 30, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
+        "stage2_epochs": 10, "stage2_schedule": "cosine",
+        "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
+        "shift_max_px": 24,
+        "stage1_time_budget_s": 180.0, "stage2_time_budget_s": 60.0,
+    },
+}
+
+_FIELDS = {f.name: f for f in fields(TrainConfig)}
+
+
+def _coerce(name: str, value: Any, source: str) -> Any:
+    """Check a YAML value's type against the field's (ints accepted for floats)."""
+    kind = type(_FIELDS[name].default)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: {name} must be true or false, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: {name} must be an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{source}: {name} must be a number, got {value!r}")
+        return float(value)
+    if kind is str:
+        if value is None:
+            return ""
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: {name} must be a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
+    """A validated :class:`TrainConfig` from field values; unknown keys are an error."""
+    unknown = sorted(set(values) - set(_FIELDS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown training config keys {unknown}; "
+                          f"known: {sorted(_FIELDS)}")
+    typed = {k: _coerce(k, v, source) for k, v in values.items()}
+    try:
+        return TrainConfig(**typed)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from None
+
+
+def profile(name: str) -> TrainConfig:
+    """The named profile (see :data:`PROFILES`)."""
+    if name not in PROFILES:
+        raise ConfigError(f"unknown training profile {name!r}; known: {sorted(PROFILES)}")
+    return from_dict(PROFILES[name], f"profile {name}")
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Field values from a YAML mapping; a ``profile`` key names the base profile.
+
+    Returns the raw mapping (``profile`` included); types and names are checked by
+    :func:`from_dict`.
+    """
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read training config: {err}") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of training config fields, got "
+                          f"{type(data).__name__}")
+    return data
+
+
+def build_config(profile_name: str = "paper", yaml_path: str | Path | None = None,
+                 overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Profile, then the YAML file's values, then ``overrides`` (flags), validated."""
+    values: dict[str, Any] = {}
+    file_values: dict[str, Any] = {}
+    if yaml_path is not None:
+        file_values = load_yaml(yaml_path)
+        profile_name = str(file_values.pop("profile", profile_name))
+    if profile_name not in PROFILES:
+        raise ConfigError(f"unknown training profile {profile_name!r}; known: {sorted(PROFILES)}")
+    values.update(PROFILES[profile_name])
+    source = f"profile {profile_name}"
+    if yaml_path is not None:
+        unknown = sorted(set(file_values) - set(_FIELDS))
+        if unknown:
+            raise ConfigError(f"{yaml_path}: unknown training config keys {unknown}; "
+                              f"known: {sorted(_FIELDS)}")
+        values.update({k: _coerce(k, v, str(yaml_path)) for k, v in file_values.items()})
+        source += f" + {yaml_path}"
+    if overrides:
+        values.update(overrides)
+        source += " + flags"
+    return from_dict(values, source)
+
+
+def profiles_yaml() -> str:
+    """The text of ``config/train_profiles.yaml``: every profile with all its values."""
+    header = ("# Training profiles of `structpose train --profile NAME`, generated from\n"
+              "# structpose_ros/training/config.py (PROFILES), the source of truth:\n"
+              "#   structpose train --write-profiles config/train_profiles.yaml\n"
+              "# A file passed with --config holds any subset of these fields (plus an optional\n"
+              "# `profile: NAME` to start from); flags override both.\n")
+    body = {name: profile(name).to_dict() for name in PROFILES}
+    return header + yaml.safe_dump(body, sort_keys=False)
+
+
+# ----------------------------------------------------------------------------- flags
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--profile``, ``--config`` and one flag per :class:`TrainConfig` field (default: unset)."""
+    group = parser.add_argument_group("training configuration (profile < --config file < flags)")
+    group.add_argument("--profile", default=None, choices=sorted(PROFILES),
+                       help="base profile (default: paper, or the --config file's `profile`)")
+    group.add_argument("--config", default=None, metavar="YAML",
+                       help="YAML file of training config fields")
+    for f in fields(TrainConfig):
+        kind = type(f.default)
+        dest = f"cfg_{f.name}"
+        if kind is bool:
+            group.add_argument(_flag(f.name), dest=dest, default=None,
+                               action=argparse.BooleanOptionalAction,
+                               help=f"(default {f.default})")
+        else:
+            metavar = "FILE" if f.name == "backbone_weights" else kind.__name__.upper()
+            group.add_argument(_flag(f.name), dest=dest, default=None, type=kind,
+                               metavar=metavar, help=f"(default {f.default!r})")
+
+
+def flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The field values given explicitly on the command line."""
+    out = {}
+    for f in fields(TrainConfig):
+        value = getattr(args, f"cfg_{f.name}", None)
+        if value is not None:
+            out[f.name] = value
+    return out
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The configuration the flags of :func:`add_config_arguments` describe."""
+    name = args.profile
+    if name is None and args.config is None:
+        name = "paper"
+    if args.config is not None and name is not None:
+        data = load_yaml(args.config)
+        if "profile" in data and data["profile"] != name:
+            raise ConfigError(f"--profile {name} contradicts {args.config}: profile "
+                              f"{data['profile']}")
+    return build_config(name or "paper", args.config, flag_overrides(args))

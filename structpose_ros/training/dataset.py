@@ -1,0 +1,291 @@
+"""Training samples: frames resized to the network input, targets, statistics, augmentation.
+
+Each source frame is *prepared* once (:func:`prepare_frame`): the colour image resized to the
+input size exactly as :class:`structpose_ros.inference.Relocalizer` resizes it at run time
+(area averaging when shrinking), K scaled with :func:`structpose_ros.geometry.
+resize_intrinsics`, and the depth / scene-coordinate targets computed from the
+*full-resolution* depth by block medians (:mod:`structpose_ros.training.targets`) - depth is
+never interpolated across invalid pixels.
+
+:class:`GeometryDataset` turns a prepared frame into tensors for one epoch. Augmentation
+(training only, deterministic for (seed, stage, epoch, frame)): photometric jitter
+(brightness, contrast, saturation) and a shift of the image by multiples of 8 px with the
+principal point moved by the same amount. Because the shift is a whole number of output
+cells, every target moves with the image and stays exact; cells shifted in from outside the
+image are marked ``inside = False`` and never trained on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from structpose_ros.geometry import resize_intrinsics, scene_coordinates
+from structpose_ros.training import targets as tg
+from structpose_ros.training.config import TrainConfig
+from structpose_ros.training.sources import FrameSource, SourceError, SourceFrame
+
+#: Luminance weights (Rec. 601) used by the saturation jitter.
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an RGB image to ``size`` (width, height) as the Relocalizer does at run time."""
+    h, w = rgb.shape[:2]
+    if (w, h) == tuple(size):
+        return rgb
+    shrink = w > size[0] or h > size[1]
+    return cv2.resize(rgb, tuple(size), interpolation=cv2.INTER_AREA if shrink
+                      else cv2.INTER_LINEAR)
+
+
+@dataclass
+class PreparedFrame:
+    """A frame at the network input size with its targets (see the module docstring).
+
+    ``depth8`` (h, w) and the 1/16 phase grids are metres with 0 = no valid depth;
+    ``scene8`` (h, w, 3) world metres, 0 where ``depth8`` is 0.
+    """
+
+    name: str
+    stamp_ns: int | None
+    rgb: np.ndarray          # (H, W, 3) uint8 at the input size
+    K_input: np.ndarray      # (3, 3) float64 intrinsics of ``rgb``
+    pose: np.ndarray         # (4, 4) float64 camera-to-world
+    depth8: np.ndarray       # (h, w) float32
+    scene8: np.ndarray       # (h, w, 3) float32
+    half_phases: dict[tuple[int, int], np.ndarray]
+
+
+def prepare_frame(frame: SourceFrame, input_size: tuple[int, int]) -> PreparedFrame:
+    """Resize and compute the targets of one frame (depth and pose required)."""
+    if frame.depth_m is None:
+        raise SourceError(f"{frame.name}: training needs depth registered to the colour image")
+    if frame.pose_cam_to_world is None:
+        raise SourceError(f"{frame.name}: training needs the camera pose")
+    h0, w0 = frame.rgb.shape[:2]
+    if frame.depth_m.shape != (h0, w0):
+        raise SourceError(f"{frame.name}: depth {frame.depth_m.shape} differs from the colour "
+                          f"image {(h0, w0)}")
+    K_input = resize_intrinsics(frame.K, (w0, h0), input_size)
+    depth8 = tg.block_median_depth(frame.depth_m, input_size, tg.STRIDE)
+    scene8, valid8 = tg.scene_coordinate_targets(depth8, frame.pose_cam_to_world, K_input)
+    scene8[~valid8] = 0.0
+    return PreparedFrame(
+        name=frame.name, stamp_ns=frame.stamp_ns, rgb=resize_rgb(frame.rgb, input_size),
+        K_input=K_input, pose=np.asarray(frame.pose_cam_to_world, dtype=np.float64),
+        depth8=depth8, scene8=scene8,
+        half_phases=tg.half_resolution_phases(frame.depth_m, input_size))
+
+
+@dataclass(frozen=True)
+class SceneStatistics:
+    """Per-scene statistics of the training data (over valid full-resolution pixels).
+
+    ``scene_mean`` (3,) world metres: mean scene coordinate; ``mean_depth`` metres: the
+    proximity parameter a; ``pixels``: how many valid pixels they average.
+    """
+
+    scene_mean: tuple[float, float, float]
+    mean_depth: float
+    pixels: int
+
+
+class _StatisticsAccumulator:
+    def __init__(self) -> None:
+        self.sum_depth = 0.0
+        self.sum_xyz = np.zeros(3)
+        self.count = 0
+
+    def add(self, frame: SourceFrame) -> None:
+        pts, valid = scene_coordinates(frame.depth_m, frame.pose_cam_to_world, frame.K)
+        self.sum_xyz += pts[valid].sum(0)
+        self.sum_depth += float(np.asarray(frame.depth_m, dtype=np.float64)[valid].sum())
+        self.count += int(valid.sum())
+
+    def result(self, where: str) -> SceneStatistics:
+        if self.count == 0:
+            raise SourceError(f"{where}: no valid depth pixel in the training frames")
+        mean = self.sum_xyz / self.count
+        return SceneStatistics(tuple(float(x) for x in mean), self.sum_depth / self.count,
+                               self.count)
+
+
+class TrainingData:
+    """The prepared training frames of a source, their statistics and camera.
+
+    With ``cache`` (required for bags) every frame is prepared once and kept in memory
+    (~(W H 3 + 20 h w) bytes each: 60 kB at 160x120, 1 MB at 640x480); without, scene frames
+    are re-read and prepared on each access.
+    """
+
+    def __init__(self, source: FrameSource, input_size: tuple[int, int], cache: bool = True,
+                 progress: bool = True, log: Callable[[str], None] = print) -> None:
+        self.source = source
+        self.input_size = tuple(input_size)
+        self.cache = cache or not source.random_access
+        acc = _StatisticsAccumulator()
+        self.frames: list[PreparedFrame] = []
+        names: list[str] = []
+        poses: list[np.ndarray] = []
+        self.K_input: np.ndarray | None = None
+        self.source_size: tuple[int, int] | None = None
+        bar = tqdm(desc="preparing frames", unit="frame", disable=not progress,
+                   total=len(source) if source.random_access else None)
+        for frame in source:
+            prepared = prepare_frame(frame, self.input_size)
+            acc.add(frame)
+            if self.K_input is None:
+                self.K_input = prepared.K_input
+                self.source_size = (frame.rgb.shape[1], frame.rgb.shape[0])
+            elif np.max(np.abs(prepared.K_input - self.K_input)) > 1e-6:
+                log(f"warning: {frame.name}: K at input size {prepared.K_input.tolist()} "
+                    f"differs from the first frame's {self.K_input.tolist()}; the checkpoint "
+                    "keeps the first")
+            names.append(prepared.name)
+            poses.append(prepared.pose)
+            if self.cache:
+                self.frames.append(prepared)
+            bar.update()
+        bar.close()
+        if not names:
+            raise SourceError(f"{source.describe()}: no training frames")
+        self.names = names
+        self.poses = np.stack(poses)
+        self.stats = acc.result(source.describe())
+        digest = hashlib.sha1()
+        for name, pose in zip(names, poses, strict=True):
+            digest.update(name.encode())
+            digest.update(np.round(pose, 6).tobytes())
+        self.fingerprint = f"{len(names)} frames sha1:{digest.hexdigest()[:16]}"
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def prepared(self, i: int) -> PreparedFrame:
+        """Prepared frame ``i`` (from memory, or read again)."""
+        if self.cache:
+            return self.frames[i]
+        return prepare_frame(self.source.get(i), self.input_size)
+
+
+def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, brightness: float,
+                  contrast: float, saturation: float) -> np.ndarray:
+    """(H, W, 3) float32 image in [0, 1] with random brightness, contrast and saturation.
+
+    Each factor is drawn uniformly from [1 - x, 1 + x]; the three are always drawn (in this
+    order) so that the random stream does not depend on which are enabled.
+    """
+    b, c, s = (rng.uniform(1 - x, 1 + x) for x in (brightness, contrast, saturation))
+    img = rgb.astype(np.float32) / 255.0
+    if brightness == contrast == saturation == 0:
+        return img
+    img = img * np.float32(b)
+    mean = float((img @ _LUMA).mean())
+    img = (img - mean) * np.float32(c) + np.float32(mean)
+    gray = (img @ _LUMA)[..., None]
+    img = (img - gray) * np.float32(s) + gray
+    return np.clip(img, 0.0, 1.0)
+
+
+class GeometryDataset(torch.utils.data.Dataset):
+    """Tensors of prepared frames for one (stage, epoch); see :meth:`__getitem__`.
+
+    Args:
+        data: the prepared frames and their statistics.
+        config: augmentation settings and seed.
+        augment: apply jitter and shifts (training) or not (evaluation, tests).
+        stage: 1 or 2 (seeds the augmentation; stage 2 shifts only with ``shift_stage2``).
+    """
+
+    def __init__(self, data: TrainingData, config: TrainConfig, augment: bool = True,
+                 stage: int = 1) -> None:
+        self.data = data
+        self.config = config
+        self.augment = augment
+        self.stage = stage
+        self.epoch = 0
+        self.mean = np.asarray(data.stats.scene_mean, dtype=np.float32)
+        self.mean_depth = np.float32(data.stats.mean_depth)
+        shift = config.shift_max_px if (stage == 1 or config.shift_stage2) else 0
+        self.shifts = np.arange(-shift, shift + 1, 8)
+        w, h = data.input_size
+        self.shape8 = (h // 8, w // 8)
+        self.shape16 = tg.grid_shape(data.input_size, tg.HALF_STRIDE)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose augmentation :meth:`__getitem__` draws."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def draw(self, i: int) -> tuple[np.random.Generator, int, int]:
+        """The augmentation stream and shift (dx, dy) in px of sample ``i`` this epoch."""
+        rng = np.random.default_rng([self.config.seed, self.stage, self.epoch, i])
+        if not self.augment:
+            return rng, 0, 0
+        dx, dy = (int(v) for v in rng.choice(self.shifts, 2))
+        return rng, dx, dy
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        """One sample as a dict of tensors.
+
+        ``image`` (3, H, W) in [0, 1], ``K`` (3, 3), ``pose`` (4, 4) float64, ``prox8``
+        (1, h, w) proximity target (1 = invalid), ``scene8`` (3, h, w) mean-centred scene
+        coordinates (0 = invalid), ``valid8`` / ``inside8`` (1, h, w) bool, the same
+        ``prox16`` / ``valid16`` / ``inside16`` at 1/16, and ``index``.
+        """
+        frame = self.data.prepared(i)
+        cfg = self.config
+        rng, dx, dy = self.draw(i)
+        if self.augment:
+            img = jitter_colour(frame.rgb, rng, cfg.jitter_brightness, cfg.jitter_contrast,
+                                cfg.jitter_saturation)
+        else:
+            img = frame.rgb.astype(np.float32) / 255.0
+        K = frame.K_input.copy()
+        if dx or dy:
+            img, _ = tg.shift_grid(img, dx, dy)
+            K[0, 2] += dx
+            K[1, 2] += dy
+        depth8, inside8 = tg.shift_grid(frame.depth8, dx // 8, dy // 8)
+        scene8, _ = tg.shift_grid(frame.scene8, dx // 8, dy // 8)
+        depth16, inside16 = tg.shift_half_grid(frame.half_phases, self.shape16, dx, dy)
+        valid8, valid16 = depth8 > 0, depth16 > 0
+        a = self.mean_depth
+        prox8 = np.where(valid8, a / (depth8 + a), np.float32(1.0)).astype(np.float32)
+        prox16 = np.where(valid16, a / (depth16 + a), np.float32(1.0)).astype(np.float32)
+        centred = np.where(valid8[..., None], scene8 - self.mean, np.float32(0.0))
+        t = torch.from_numpy
+        return {
+            "image": t(np.ascontiguousarray(img.transpose(2, 0, 1))),
+            "K": t(K.astype(np.float32)),
+            "pose": t(frame.pose.copy()),
+            "prox8": t(prox8[None]),
+            "scene8": t(np.ascontiguousarray(centred.transpose(2, 0, 1).astype(np.float32))),
+            "valid8": t(valid8[None]),
+            "inside8": t(inside8[None]),
+            "prox16": t(prox16[None]),
+            "valid16": t(valid16[None]),
+            "inside16": t(inside16[None]),
+            "index": i,
+        }
+
+
+def epoch_order(n: int, seed: int, stage: int, epoch: int) -> np.ndarray:
+    """The frame order of an epoch: a permutation fixed by (seed, stage, epoch)."""
+    return np.random.default_rng([seed, stage, epoch, 1 << 20]).permutation(n)
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    """Stack samples into a batch (``index`` becomes a tensor of indices)."""
+    out = {k: torch.stack([s[k] for s in samples]) for k in samples[0] if k != "index"}
+    out["index"] = torch.tensor([s["index"] for s in samples])
+    return out

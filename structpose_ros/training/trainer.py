@@ -1,0 +1,440 @@
+"""The two-stage training loop (METHOD.md, Training): geometry, then pose.
+
+Stage 1 trains everything on L_geom with Adam. Stage 2 trains on L_pose through the
+weighted Kabsch layer with two Adam parameter groups, the weighting CNN at
+``stage2_lr_weights`` and every other parameter at ``stage2_lr_other``, with the network in
+train mode but every BatchNorm module in eval mode (running statistics frozen; BN affine
+parameters still learn at the small rate).
+
+Outputs in ``OUT_DIR``: ``config.yaml`` (the resolved configuration), ``checkpoints/stage{S}-
+epoch{EEEE}.pt`` after every epoch (network, optimiser state, epoch, stage, RNG states,
+config; the newest ``keep_checkpoints`` are kept), ``geometry.pt`` (the network after stage
+1: the "without pose stage" ablation), ``model.pt`` (the final network), ``epochs.csv`` and
+``steps.csv`` (losses, learning rates, times). ``--resume`` continues from the newest epoch
+checkpoint; without a time budget the result is bit-identical to an uninterrupted run on the
+same machine and device.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import random
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import yaml
+from tqdm import tqdm
+
+from structpose_ros.checkpoint import CameraModel, load_checkpoint, save_checkpoint
+from structpose_ros.geometry import rotation_error_deg
+from structpose_ros.model.config import ModelConfig
+from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.model.network import StructPoseNet, load_backbone_weights
+from structpose_ros.training.config import TrainConfig, from_dict
+from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate, epoch_order
+from structpose_ros.training.losses import geometry_loss, pose_loss
+
+STATE_FORMAT = "structpose_ros.training_state"
+_CKPT_RE = re.compile(r"^stage([12])-epoch(\d{4})\.pt$")
+#: Settings that may differ between a run and its ``--resume`` (they do not change results).
+RESUMABLE_CHANGES = ("workers", "keep_checkpoints")
+
+
+class TrainingError(RuntimeError):
+    """A training run that cannot start or continue; the text says why."""
+
+
+def set_batchnorm_eval(net: torch.nn.Module) -> int:
+    """Put every BatchNorm module in eval mode (freezing running statistics); returns count."""
+    n = 0
+    for m in net.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+            n += 1
+    return n
+
+
+def lr_factor(schedule: str, progress: float, epoch: int, config: TrainConfig,
+              epochs: int) -> float:
+    """Learning-rate multiplier at ``progress`` in [0, 1] of a stage (``epoch`` 0-based).
+
+    ``step`` decays by ``stage1_lr_step_epochs`` / ``stage1_lr_gamma`` on the epoch count
+    (on ``progress * epochs`` when a time budget drives the progress), ``cosine`` from 1 to
+    ``cosine_floor``.
+    """
+    progress = min(max(progress, 0.0), 1.0)
+    if schedule == "constant":
+        return 1.0
+    if schedule == "step":
+        effective = max(epoch, int(progress * epochs))
+        return config.stage1_lr_gamma ** (effective // config.stage1_lr_step_epochs)
+    floor = config.cosine_floor
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def rng_state() -> dict[str, Any]:
+    """Global RNG states (torch, numpy, python) as tensors and plain lists."""
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]),
+                      float(np_state[4])],
+            "python": [py_state[0], list(py_state[1]), py_state[2]]}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`rng_state`."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n[0], np.array(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+    p = state["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+
+
+@dataclass
+class TrainResult:
+    """Where a run left its files, and what it did."""
+
+    out_dir: Path
+    model_path: Path
+    geometry_path: Path
+    epochs: dict[int, int] = field(default_factory=dict)   # stage -> epochs run
+    seconds: dict[int, float] = field(default_factory=dict)  # stage -> wall clock
+
+
+class _CsvLog:
+    def __init__(self, path: Path, columns: list[str], append: bool) -> None:
+        self.path, self.columns = path, columns
+        if not (append and path.is_file()):
+            with open(path, "w", newline="") as f:
+                csv.writer(f).writerow(columns)
+
+    def write(self, row: dict[str, Any]) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([_fmt(row.get(c, "")) for c in self.columns])
+
+
+def _truncate_csv(path: Path, stage: int, epochs_done: int) -> None:
+    """Drop log rows after (stage, epochs_done): the part of an interrupted epoch."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    keep = [rows[0]] + [r for r in rows[1:]
+                        if (int(r[0]), int(r[1])) <= (stage, epochs_done)]
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows(keep)
+
+
+def _fmt(v: Any) -> Any:
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+STEP_COLUMNS = ["stage", "epoch", "step", "lr", "loss", "scene_l1", "depth_l1", "depth_half_l1",
+                "rotation_l1", "translation_l1", "position_error_m", "rotation_error_deg",
+                "failed", "seconds"]
+EPOCH_COLUMNS = ["stage", "epoch", "steps", "loss", "scene_l1", "depth_l1", "depth_half_l1",
+                 "rotation_l1", "translation_l1", "position_error_m", "rotation_error_deg",
+                 "failed", "lr", "seconds", "stage_elapsed_s"]
+
+
+class Trainer:
+    """Runs both stages on prepared training data.
+
+    Args:
+        config: the training configuration.
+        data: prepared training frames (their statistics set the model's scene mean and a).
+        out_dir: where checkpoints and logs go.
+        device: a torch device (see :func:`structpose_ros.inference.select_device`).
+        progress: show tqdm bars.
+        log: callable taking one message line.
+        provenance: free-form strings stored in the checkpoints (e.g. the data source).
+    """
+
+    def __init__(self, config: TrainConfig, data: TrainingData, out_dir: str | Path,
+                 device: torch.device | str = "cpu", progress: bool = True,
+                 log: Callable[[str], None] = print,
+                 provenance: dict[str, str] | None = None) -> None:
+        self.config = config
+        self.data = data
+        self.out_dir = Path(out_dir)
+        self.device = torch.device(device)
+        self.progress = progress
+        self.log = log
+        self.provenance = dict(provenance or {})
+        if tuple(data.input_size) != config.input_size:
+            raise TrainingError(f"data prepared at {data.input_size}, config wants "
+                                f"{config.input_size}")
+        self.ckpt_dir = self.out_dir / "checkpoints"
+        assert data.K_input is not None
+        self.camera = CameraModel(K=data.K_input, width=config.input_width,
+                                  height=config.input_height)
+
+    # ----------------------------------------------------------------------------- setup
+    def build_network(self) -> StructPoseNet:
+        """The seeded, initialised network with the data's scene statistics."""
+        cfg = self.config
+        torch.manual_seed(cfg.seed)
+        net = StructPoseNet(ModelConfig(input_width=cfg.input_width,
+                                        input_height=cfg.input_height,
+                                        scene_kernel=cfg.scene_kernel))
+        if cfg.backbone_weights:
+            load_backbone_weights(net, cfg.backbone_weights)
+            self.log(f"backbone initialised from {cfg.backbone_weights}")
+        net.set_scene_statistics(list(self.data.stats.scene_mean), self.data.stats.mean_depth)
+        return net.to(self.device)
+
+    def optimizer(self, net: StructPoseNet, stage: int) -> torch.optim.Adam:
+        """Adam for a stage: one group (stage 1) or weighting CNN + the rest (stage 2)."""
+        cfg = self.config
+        if stage == 1:
+            groups = [{"params": list(net.parameters()), "lr": cfg.stage1_lr,
+                       "base_lr": cfg.stage1_lr, "name": "all"}]
+        else:
+            weight_ids = {id(p) for p in net.weight_net.parameters()}
+            groups = [{"params": list(net.weight_net.parameters()), "lr": cfg.stage2_lr_weights,
+                       "base_lr": cfg.stage2_lr_weights, "name": "weighting"},
+                      {"params": [p for p in net.parameters() if id(p) not in weight_ids],
+                       "lr": cfg.stage2_lr_other, "base_lr": cfg.stage2_lr_other,
+                       "name": "other"}]
+        return torch.optim.Adam(groups, weight_decay=cfg.weight_decay)
+
+    # ----------------------------------------------------------------------------- checkpoints
+    def _checkpoints(self) -> list[tuple[int, int, Path]]:
+        found = []
+        if self.ckpt_dir.is_dir():
+            for p in self.ckpt_dir.iterdir():
+                m = _CKPT_RE.match(p.name)
+                if m:
+                    found.append((int(m.group(1)), int(m.group(2)), p))
+        return sorted(found)
+
+    def _save_epoch(self, net: StructPoseNet, opt: torch.optim.Adam, stage: int, epochs_done: int,
+                    stage_complete: bool, elapsed: dict[int, float],
+                    epochs_run: dict[int, int]) -> Path:
+        state = {"format": STATE_FORMAT, "stage": stage, "epochs_done": epochs_done,
+                 "epochs_run": {str(k): int(v) for k, v in epochs_run.items()},
+                 "stage_complete": stage_complete, "optimizer": opt.state_dict(),
+                 "rng": rng_state(), "config": self.config.to_dict(),
+                 "elapsed_s": {str(k): float(v) for k, v in elapsed.items()},
+                 "data": self.data.fingerprint, **self._summary()}
+        path = self.ckpt_dir / f"stage{stage}-epoch{epochs_done:04d}.pt"
+        save_checkpoint(path, net, self.camera, extra={"training": state})
+        keep = self.config.keep_checkpoints
+        if keep:
+            for _, _, old in self._checkpoints()[:-keep]:
+                old.unlink(missing_ok=True)
+        return path
+
+    def _summary(self) -> dict[str, Any]:
+        return {"provenance": self.provenance, "scene_statistics": {
+            "scene_mean": list(self.data.stats.scene_mean),
+            "mean_depth": self.data.stats.mean_depth, "pixels": self.data.stats.pixels}}
+
+    def _save_model(self, net: StructPoseNet, path: Path, stage: int,
+                    epochs: dict[int, int]) -> Path:
+        extra = {"training_summary": {"stage": stage, "epochs": {str(k): v for k, v in
+                                                                epochs.items()},
+                                      "config": self.config.to_dict(),
+                                      "data": self.data.fingerprint, **self._summary()}}
+        return save_checkpoint(path, net, self.camera, extra=extra)
+
+    def _resume_state(self, net: StructPoseNet) -> dict[str, Any] | None:
+        found = self._checkpoints()
+        if not found:
+            raise TrainingError(f"--resume: no epoch checkpoint in {self.ckpt_dir}")
+        path = found[-1][2]
+        ckpt = load_checkpoint(path)
+        state = ckpt.extra.get("training")
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise TrainingError(f"{path}: not a training checkpoint (no training state)")
+        saved = from_dict(state["config"], str(path))
+        diff = [k for k, v in saved.to_dict().items()
+                if self.config.to_dict()[k] != v and k not in RESUMABLE_CHANGES]
+        if diff:
+            raise TrainingError(
+                f"{path}: was trained with different settings: "
+                + ", ".join(f"{k}={saved.to_dict()[k]!r} (now {self.config.to_dict()[k]!r})"
+                            for k in diff) + "; resume with the original settings")
+        if state["data"] != self.data.fingerprint:
+            raise TrainingError(f"{path}: was trained on different data ({state['data']}; now "
+                                f"{self.data.fingerprint})")
+        net.load_state_dict(ckpt.state_dict)
+        net.set_scene_statistics(list(ckpt.scene_mean), ckpt.mean_depth)
+        self.log(f"resuming from {path} (stage {state['stage']}, {state['epochs_done']} epochs"
+                 f"{', stage complete' if state['stage_complete'] else ''})")
+        state["path"] = str(path)
+        return state
+
+    # ----------------------------------------------------------------------------- loop
+    def run(self, resume: bool = False) -> TrainResult:
+        """Train both stages (or continue with ``resume``); returns the output paths."""
+        cfg = self.config
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if not resume and self._checkpoints():
+            raise TrainingError(f"{self.ckpt_dir} already holds checkpoints: use --resume to "
+                                "continue that run, or another OUT_DIR")
+        (self.out_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+        net = self.build_network()
+        state = self._resume_state(net) if resume else None
+        if state is not None:
+            for name in ("steps.csv", "epochs.csv"):
+                _truncate_csv(self.out_dir / name, state["stage"], state["epochs_done"])
+        steps_log = _CsvLog(self.out_dir / "steps.csv", STEP_COLUMNS, append=resume)
+        epochs_log = _CsvLog(self.out_dir / "epochs.csv", EPOCH_COLUMNS, append=resume)
+        elapsed = {1: 0.0, 2: 0.0}
+        if state is not None:
+            elapsed.update({int(k): v for k, v in state["elapsed_s"].items()})
+        result = TrainResult(self.out_dir, self.out_dir / "model.pt",
+                             self.out_dir / "geometry.pt")
+        if state is not None:
+            set_rng_state(state["rng"])
+            result.epochs.update({int(k): v for k, v in state.get("epochs_run", {}).items()})
+        for stage in (1, 2):
+            epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
+            start, opt_state = 0, None
+            if state is not None and (stage < state["stage"] or (
+                    stage == state["stage"] and state["stage_complete"])):
+                if stage == 1 and not result.geometry_path.is_file():
+                    if state["stage"] == 1:
+                        self._save_model(net, result.geometry_path, 1, result.epochs)
+                    else:
+                        self.log(f"warning: {result.geometry_path} is missing and cannot be "
+                                 "rebuilt from a pose-stage checkpoint")
+                continue
+            if state is not None and stage == state["stage"]:
+                start, opt_state = state["epochs_done"], state["optimizer"]
+            opt = self.optimizer(net, stage)
+            if opt_state is not None:
+                opt.load_state_dict(opt_state)
+            self._run_stage(net, opt, stage, start, epochs, elapsed, steps_log, epochs_log,
+                            result.epochs)
+            if stage == 1:
+                self._save_model(net, result.geometry_path, 1, result.epochs)
+        result.seconds = dict(elapsed)
+        self._save_model(net, result.model_path, 2, result.epochs)
+        self.log(f"model written to {result.model_path} (geometry stage only: "
+                 f"{result.geometry_path})")
+        return result
+
+    def _run_stage(self, net: StructPoseNet, opt: torch.optim.Adam, stage: int, start: int,
+                   epochs: int, elapsed: dict[int, float], steps_log: _CsvLog,
+                   epochs_log: _CsvLog, epochs_run: dict[int, int]) -> None:
+        cfg = self.config
+        budget = cfg.stage1_time_budget_s if stage == 1 else cfg.stage2_time_budget_s
+        schedule = cfg.stage1_schedule if stage == 1 else cfg.stage2_schedule
+        dataset = GeometryDataset(self.data, cfg, augment=True, stage=stage)
+        n, bs = len(dataset), cfg.batch_size
+        steps_per_epoch = max(1, n // bs)
+        name = "geometry" if stage == 1 else "pose"
+        bar = tqdm(total=epochs * steps_per_epoch, initial=start * steps_per_epoch,
+                   desc=f"stage {stage} ({name})", unit="step", disable=not self.progress,
+                   dynamic_ncols=True)
+        epoch = start
+        stop = epochs == 0
+        while epoch < epochs and not stop:
+            t_epoch = time.perf_counter()
+            dataset.set_epoch(epoch)
+            order = epoch_order(n, cfg.seed, stage, epoch)
+            batches = [order[i:i + bs].tolist() for i in range(0, steps_per_epoch * bs, bs)]
+            loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches,
+                                                 collate_fn=collate, num_workers=cfg.workers)
+            net.train()
+            if stage == 2:
+                set_batchnorm_eval(net)
+            sums: dict[str, float] = {}
+            steps = 0
+            lr = 0.0
+            t_last = t_epoch
+            for k, batch in enumerate(loader):
+                progress = (epoch + k / steps_per_epoch) / max(epochs, 1)
+                if budget:
+                    progress = max(progress, elapsed[stage] / budget)
+                factor = lr_factor(schedule, progress, epoch, cfg, epochs)
+                for group in opt.param_groups:
+                    group["lr"] = group["base_lr"] * factor
+                lr = opt.param_groups[0]["lr"]
+                batch = {key: v.to(self.device) for key, v in batch.items()}
+                row = self._step(net, opt, stage, batch)
+                now = time.perf_counter()   # the budget counts loading and bookkeeping too
+                dt, t_last = now - t_last, now
+                elapsed[stage] += dt
+                steps += 1
+                for key, v in row.items():
+                    sums[key] = sums.get(key, 0.0) + v
+                steps_log.write({"stage": stage, "epoch": epoch + 1,
+                                 "step": epoch * steps_per_epoch + k + 1, "lr": lr,
+                                 "seconds": dt, **row})
+                bar.update()
+                bar.set_postfix(epoch=epoch + 1, loss=f"{row['loss']:.4f}")
+                if budget and elapsed[stage] >= budget:
+                    stop = True
+                    break
+            epoch += 1
+            means = {key: v / max(steps, 1) for key, v in sums.items()}
+            if "failed" in sums:
+                means["failed"] = int(sums["failed"])
+            complete = stop or epoch >= epochs
+            epochs_run[stage] = epoch
+            self._save_epoch(net, opt, stage, epoch, complete, elapsed, epochs_run)
+            now = time.perf_counter()
+            elapsed[stage] += now - t_last
+            epochs_log.write({"stage": stage, "epoch": epoch, "steps": steps, "lr": lr,
+                              "seconds": now - t_epoch, "stage_elapsed_s": elapsed[stage],
+                              **means})
+            if stop:
+                self.log(f"stage {stage}: time budget of {budget:.0f} s reached after "
+                         f"{epoch} epoch(s) (the last one partial)")
+        bar.close()
+        if epochs == 0 or start >= epochs:
+            epochs_run[stage] = epoch
+            self._save_epoch(net, opt, stage, epoch, True, elapsed, epochs_run)
+
+    def _step(self, net: StructPoseNet, opt: torch.optim.Adam, stage: int,
+              batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        cfg = self.config
+        if stage == 1:
+            l2, l3, l4 = net.encode(batch["image"])
+            d16, d8 = net.decode(l2, l3, l4)
+            scene, prox, prox_half = net.heads(l2, d16, d8)
+            loss = geometry_loss(scene, prox, prox_half, batch, cfg.alpha_half_depth,
+                                 cfg.mask_loss)
+            opt.zero_grad(set_to_none=True)
+            loss.total.backward()
+            self._clip(net)
+            opt.step()
+            return {"loss": float(loss.total.detach()), "scene_l1": float(loss.scene),
+                    "depth_l1": float(loss.depth), "depth_half_l1": float(loss.depth_half)}
+        out = net.network(batch["image"], batch["K"])
+        b = out.weights.shape[0]
+        weights = (out.weights * batch["inside8"].to(out.weights.dtype)).reshape(b, -1)
+        cam = out.cam_coords.flatten(2).transpose(1, 2)
+        scene = out.scene_coords.flatten(2).transpose(1, 2)
+        R, t, ok = weighted_kabsch(cam, scene, weights)
+        loss = pose_loss(R, t, ok, batch["pose"])
+        row = {"loss": float(loss.total.detach()), "rotation_l1": float(loss.rotation),
+               "translation_l1": float(loss.translation), "failed": float((~ok).sum())}
+        if bool(ok.any()):
+            opt.zero_grad(set_to_none=True)
+            loss.total.backward()
+            self._clip(net)
+            opt.step()
+            with torch.no_grad():
+                gt = batch["pose"].to(R.dtype)
+                pos = (t[ok] - gt[ok, :3, 3]).norm(dim=-1).mean()
+                rot = rotation_error_deg(R[ok].detach().cpu().numpy(),
+                                         gt[ok, :3, :3].cpu().numpy()).mean()
+            row.update(position_error_m=float(pos), rotation_error_deg=float(rot))
+        return row
+
+    def _clip(self, net: StructPoseNet) -> None:
+        if self.config.grad_clip_norm:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), self.config.grad_clip_norm)

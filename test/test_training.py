@@ -1,0 +1,287 @@
+"""Training: targets, augmentation, configuration, both stages, resume."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from tiny_scene import TINY, plane_depth, write_tiny_scene
+
+from structpose_ros import geometry as g
+from structpose_ros.checkpoint import load_checkpoint
+from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.model.network import camera_rays
+from structpose_ros.training import config as tc
+from structpose_ros.training import targets as tg
+from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate
+from structpose_ros.training.losses import geometry_loss, pose_loss
+from structpose_ros.training.sources import FrameSource, SourceConfig
+from structpose_ros.training.trainer import Trainer
+from structpose_ros.training.train_cli import add_arguments
+
+REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return write_tiny_scene(tmp_path_factory.mktemp("scene") / "room")
+
+
+def _data(scene, cfg, split="train"):
+    return TrainingData(FrameSource(scene, SourceConfig(split=split)), cfg.input_size,
+                        progress=False)
+
+
+def _brute_force_medians(depth, input_size, stride, offset=(0, 0)):
+    h0, w0 = depth.shape
+    rows, cols = tg.grid_shape(input_size, stride, offset)
+    cells = {}
+    for r in range(h0):
+        for c in range(w0):
+            d = depth[r, c]
+            if not (np.isfinite(d) and d > 0):
+                continue
+            x = (c + 0.5) * input_size[0] / w0 + offset[0]
+            y = (r + 0.5) * input_size[1] / h0 + offset[1]
+            cells.setdefault((int(y // stride), int(x // stride)), []).append(d)
+    out = np.zeros((rows, cols), np.float32)
+    for (r, c), vals in cells.items():
+        if 0 <= r < rows and 0 <= c < cols:
+            out[r, c] = np.median(vals)
+    return out
+
+
+def test_block_median_takes_the_median_of_valid_pixels_and_zero_for_empty_cells():
+    depth = np.full((16, 32), np.nan, np.float32)   # 32x16 full res -> 16x8 input, 2 cells
+    depth[0, 0], depth[3, 5], depth[15, 15], depth[7, 1] = 1.0, 2.0, 3.0, 10.0
+    depth[4, 20] = 0.0                               # 0 = invalid too
+    out = tg.block_median_depth(depth, (16, 8), 8)
+    assert out.shape == (1, 2)
+    assert out[0, 0] == pytest.approx(2.5) and out[0, 1] == 0.0
+
+
+@pytest.mark.parametrize("input_size, stride, offset", [
+    ((16, 12), 8, (0, 0)), ((16, 12), 16, (8, 0)), ((16, 12), 16, (8, 8)),
+    ((12, 9), 8, (0, 0)), ((20, 15), 16, (0, 8))])
+def test_block_median_matches_brute_force_for_regular_and_fractional_blocks(
+        input_size, stride, offset):
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.5, 5.0, (48, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = np.nan
+    depth[:20, :20] = np.nan                         # one empty region
+    np.testing.assert_allclose(tg.block_median_depth(depth, input_size, stride, offset),
+                               _brute_force_medians(depth, input_size, stride, offset),
+                               rtol=1e-6)
+
+
+def test_scene_coordinate_targets_give_the_exact_pose_through_kabsch():
+    K_full = np.array([[150.0, 0, 63.2], [0, 155.0, 49.1], [0, 0, 1]])
+    depth = plane_depth((128, 96), K_full)
+    K_in = g.resize_intrinsics(K_full, (128, 96), (64, 48))
+    pose = g.make_pose(g.quaternion_to_rotation([0.2, -0.1, 0.4, 0.85]), [0.3, -1.2, 2.0])
+    d8 = tg.block_median_depth(depth, (64, 48), 8)
+    s8, valid = tg.scene_coordinate_targets(d8, pose, K_in)
+    assert valid.all()
+    rays = camera_rays(6, 8, torch.from_numpy(K_in)[None].double())[0]
+    cam = (torch.from_numpy(d8).double()[None] * rays).reshape(3, -1).T[None]
+    R, t, ok = weighted_kabsch(cam, torch.from_numpy(s8).double().reshape(-1, 3)[None],
+                               torch.ones(1, 48, dtype=torch.float64))
+    assert ok.item()
+    np.testing.assert_allclose(g.make_pose(R[0].numpy(), t[0].numpy()), pose, atol=1e-5)
+
+
+@pytest.mark.parametrize("dx", [-24, -8, 0, 8, 16, 24])
+@pytest.mark.parametrize("dy", [-16, 8, 24])
+def test_half_resolution_target_of_a_shifted_image_equals_recomputing_it(dx, dy):
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.5, 5.0, (48, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = np.nan
+    shifted, _ = tg.shift_grid(depth, dx, dy, fill=np.nan)
+    direct = tg.block_median_depth(shifted, (64, 48), 16)
+    out, inside = tg.shift_half_grid(tg.half_resolution_phases(depth, (64, 48)),
+                                     direct.shape, dx, dy)
+    np.testing.assert_array_equal(out[inside], direct[inside])
+    assert np.all(direct[~inside] == 0)
+
+
+def test_shift_augmentation_moves_image_targets_and_principal_point_together(scene):
+    cfg = tc.profile("cpu").replace(**TINY, shift_max_px=16, jitter_brightness=0.0,
+                                    jitter_contrast=0.0, jitter_saturation=0.0)
+    data = _data(scene, cfg)
+    plain = GeometryDataset(data, cfg, augment=False)[0]
+    aug = GeometryDataset(data, cfg, augment=True)
+    for epoch in range(50):
+        aug.set_epoch(epoch)
+        _, dx, dy = aug.draw(0)
+        if dx and dy:
+            break
+    s = aug[0]
+    img, _ = tg.shift_grid(plain["image"].permute(1, 2, 0).numpy(), dx, dy)
+    np.testing.assert_array_equal(s["image"].permute(1, 2, 0).numpy(), img)
+    np.testing.assert_allclose(s["K"][:2, 2] - plain["K"][:2, 2], [dx, dy])
+    sc, inside = tg.shift_grid(plain["scene8"].permute(1, 2, 0).numpy(), dx // 8, dy // 8)
+    np.testing.assert_array_equal(s["scene8"].permute(1, 2, 0).numpy(), sc)
+    np.testing.assert_array_equal(s["inside8"][0].numpy(), inside)
+    assert not inside.all()
+    # The shifted depth, unprojected with the shifted K, still lands on the shifted targets.
+    a = data.stats.mean_depth
+    prox = s["prox8"][0].numpy().astype(np.float64)
+    depth = a * (1 - prox) / prox
+    valid = (s["valid8"][0] & s["inside8"][0]).numpy()
+    pts, _ = g.scene_coordinates(np.where(valid, depth, np.nan), data.prepared(0).pose,
+                                 g.output_intrinsics(s["K"].double().numpy(), 8))
+    centred = pts - np.asarray(data.stats.scene_mean)
+    np.testing.assert_allclose(centred[valid], sc[valid], atol=2e-4)
+
+
+def test_augmentation_is_deterministic_for_seed_and_epoch(scene):
+    cfg = tc.profile("cpu").replace(**TINY)
+    data = _data(scene, cfg)
+    a, b = GeometryDataset(data, cfg), GeometryDataset(data, cfg)
+    a.set_epoch(3)
+    b.set_epoch(3)
+    assert torch.equal(a[2]["image"], b[2]["image"])
+    b.set_epoch(4)
+    assert not torch.equal(a[2]["image"], b[2]["image"])
+
+
+def test_invalid_cells_have_the_papers_zero_targets_unless_the_loss_is_masked(scene):
+    cfg = tc.profile("cpu").replace(**TINY)
+    data = _data(scene, cfg)
+    batch = collate([GeometryDataset(data, cfg, augment=False)[i] for i in range(len(data))])
+    invalid = ~batch["valid8"]
+    assert invalid.any(), "the synthetic room has windows and screens without depth"
+    assert torch.all(batch["prox8"][invalid] == 1.0)
+    assert torch.all(batch["scene8"].masked_select(invalid.expand(-1, 3, -1, -1)) == 0.0)
+    # A prediction that is perfect on valid cells only has zero masked loss, not unmasked.
+    scene = batch["scene8"].clone()
+    prox = torch.where(batch["valid8"], batch["prox8"], torch.zeros_like(batch["prox8"]))
+    half = batch["prox16"]
+    masked = geometry_loss(scene, prox, half, batch, mask=True)
+    unmasked = geometry_loss(scene, prox, half, batch, mask=False)
+    assert masked.total.item() == pytest.approx(0.0, abs=1e-7)
+    assert unmasked.depth.item() > 0.01
+
+
+def test_pose_loss_masks_failed_alignments_without_nan_gradients():
+    R = torch.eye(3, dtype=torch.float64).repeat(2, 1, 1).requires_grad_()
+    t = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    R_in = torch.where(torch.tensor([True, False])[:, None, None], R, torch.nan)
+    gt = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    gt[:, 0, 3] = 0.5
+    loss = pose_loss(R_in, t, torch.tensor([True, False]), gt)
+    loss.total.backward()
+    assert loss.total.item() == pytest.approx(0.5)
+    assert torch.isfinite(R.grad).all() and torch.isfinite(t.grad).all()
+    assert torch.all(t.grad[1] == 0) and t.grad[0, 0].item() == -1.0
+
+
+# ------------------------------------------------------------------------------ config
+def test_profiles_file_in_the_repository_matches_the_code():
+    assert (REPO / "config" / "train_profiles.yaml").read_text() == tc.profiles_yaml()
+    values = yaml.safe_load((REPO / "config" / "train_profiles.yaml").read_text())
+    assert tc.from_dict(values["cpu"]) == tc.profile("cpu")
+
+
+def test_yaml_with_an_unknown_key_is_an_error_naming_it(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("profile: cpu\nstage1_epochs: 3\nstage1_epoks: 4\n")
+    with pytest.raises(tc.ConfigError, match="stage1_epoks"):
+        tc.build_config("paper", path)
+
+
+def test_flags_override_the_yaml_file_which_overrides_the_profile(tmp_path):
+    import argparse
+
+    path = tmp_path / "run.yaml"
+    path.write_text("profile: cpu\nstage1_epochs: 3\nbatch_size: 2\n")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["s", "o", "--config", str(path), "--batch-size", "6",
+                              "--mask-loss", "--shift-max-px", "8"])
+    cfg = tc.config_from_args(args)
+    assert (cfg.input_width, cfg.stage1_epochs, cfg.batch_size) == (160, 3, 6)
+    assert cfg.mask_loss and cfg.shift_max_px == 8
+    assert tc.config_from_args(parser.parse_args(["s", "o"])) == tc.TrainConfig()
+    with pytest.raises(tc.ConfigError, match="multiple of 8"):
+        tc.config_from_args(parser.parse_args(["s", "o", "--shift-max-px", "12"]))
+
+
+# ------------------------------------------------------------------------------ training
+def _fixed_batch_loss(net, data, cfg):
+    batch = collate([GeometryDataset(data, cfg, augment=False)[i] for i in range(len(data))])
+    net.train()
+    with torch.no_grad():
+        l2, l3, l4 = net.encode(batch["image"])
+        d16, d8 = net.decode(l2, l3, l4)
+        return geometry_loss(*net.heads(l2, d16, d8), batch).total.item()
+
+
+def test_a_few_training_steps_lower_the_geometry_loss(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=0,
+                                    stage1_schedule="constant", keep_checkpoints=1,
+                                    shift_max_px=0, jitter_brightness=0.0,
+                                    jitter_contrast=0.0, jitter_saturation=0.0)
+    data = _data(scene, cfg)
+    trainer = Trainer(cfg, data, tmp_path / "run", progress=False, log=lambda m: None)
+    before = _fixed_batch_loss(trainer.build_network(), data, cfg)
+    result = trainer.run()
+    after_net = load_checkpoint(result.geometry_path).build_network()
+    after = _fixed_batch_loss(after_net, data, cfg)
+    assert after < 0.9 * before, (before, after)
+
+
+def test_pose_stage_freezes_batchnorm_and_barely_moves_non_weighting_parameters(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=2,
+                                    stage2_schedule="constant", keep_checkpoints=1)
+    result = Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False,
+                     log=lambda m: None).run()
+    before = load_checkpoint(result.geometry_path).state_dict
+    after = load_checkpoint(result.model_path).state_dict
+    steps = 2 * (6 // cfg.batch_size)
+    moved_weighting, moved_other = 0.0, 0.0
+    for name, value in before.items():
+        delta = (after[name].double() - value.double()).abs().max().item()
+        if "running_" in name or "num_batches_tracked" in name:
+            assert delta == 0.0, f"BatchNorm statistic {name} changed in the pose stage"
+        elif name.startswith("weight_net."):
+            moved_weighting = max(moved_weighting, delta)
+        else:
+            moved_other = max(moved_other, delta)
+    # Adam moves a parameter by at most ~3.2 lr per step; lr 1e-6 outside the weighting CNN.
+    assert 0.0 < moved_other <= 3.2 * steps * cfg.stage2_lr_other
+    assert moved_weighting > 50 * moved_other
+
+
+def test_paper_profile_trains_a_few_steps_at_640x480(tmp_path):
+    scene = write_tiny_scene(tmp_path / "room", train_frames=2, test_frames=1, size=(640, 480))
+    cfg = tc.profile("paper").replace(batch_size=2, stage1_epochs=1, stage2_epochs=1,
+                                      keep_checkpoints=1)
+    result = Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False,
+                     log=lambda m: None).run()
+    ckpt = load_checkpoint(result.model_path)
+    assert ckpt.model_config.input_size == (640, 480)
+    np.testing.assert_allclose(ckpt.camera.K, [[525, 0, 319.5], [0, 525, 239.5], [0, 0, 1]])
+    rows = list(__import__("csv").DictReader(open(tmp_path / "run" / "steps.csv")))
+    assert [(r["stage"], float(r["lr"])) for r in rows] == [("1", 1e-4), ("2", 1e-3)]
+    assert all(np.isfinite(float(r["loss"])) for r in rows)
+
+
+def test_resume_continues_bit_identically(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=2, stage2_epochs=1, keep_checkpoints=0)
+    data = _data(scene, cfg)
+    quiet = {"progress": False, "log": lambda m: None}
+    whole = Trainer(cfg, data, tmp_path / "whole", **quiet).run()
+    # An interrupted run: only its first epoch checkpoint survived.
+    (tmp_path / "cut" / "checkpoints").mkdir(parents=True)
+    shutil.copy(tmp_path / "whole" / "checkpoints" / "stage1-epoch0001.pt",
+                tmp_path / "cut" / "checkpoints")
+    resumed = Trainer(cfg, data, tmp_path / "cut", **quiet).run(resume=True)
+    a = load_checkpoint(whole.model_path).state_dict
+    b = load_checkpoint(resumed.model_path).state_dict
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    with pytest.raises(Exception, match="different settings"):
+        Trainer(cfg.replace(stage1_lr=1e-3), data, tmp_path / "cut", **quiet).run(resume=True)
