@@ -19,6 +19,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
                 "convert a 7-Scenes-layout scene into one MCAP bag per sequence"),
     "bench latency": ("structpose_ros.bench.latency",
                       "per-stage inference latency, eager vs optimised"),
+    "train": ("structpose_ros.training.train_cli",
+              "train a model on a scene folder or bag (geometry, then pose stage)"),
+    "evaluate": ("structpose_ros.evaluation.evaluate_cli",
+                 "pose / depth accuracy and failure awareness of a checkpoint"),
+    "bench accuracy": ("structpose_ros.bench.accuracy",
+                       "structpose vs PoseNet, PnP-RANSAC, ablations on a synthetic scene"),
 }
 
 
