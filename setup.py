@@ -13,7 +13,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
     ],
     python_requires=">=3.10",
     # Ranges a Jazzy machine (Ubuntu 24.04, Python 3.12) can meet; the exact versions used
@@ -33,7 +33,9 @@ setup(
         # rclpy and the message packages as wheels, for machines without a ROS install.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # Test-only tools, among them independent checkers of the bags we write.
-        "test": ["pytest>=7", "ruff>=0.5", "rosbags>=0.10", "pymcap-cli>=0.30"],
+        # colcon + ament_package build the package in a temporary workspace in a test.
+        "test": ["pytest>=7", "ruff>=0.5", "rosbags>=0.10", "pymcap-cli>=0.30",
+                 "colcon-common-extensions>=0.3", "ros-jazzy-ament-package"],
     },
     zip_safe=True,
     maintainer="structpose_ros developers",
@@ -43,6 +45,7 @@ setup(
     entry_points={
         "console_scripts": [
             "structpose = structpose_ros.cli:main",
+            "relocalize = structpose_ros.node:main",
         ],
     },
 )

@@ -79,12 +79,12 @@ demo:
   stage1_lr_gamma: 0.1
   alpha_half_depth: 0.5
   mask_loss: false
-  stage1_time_budget_s: 180.0
+  stage1_time_budget_s: 600.0
   stage2_epochs: 10
   stage2_lr_weights: 0.001
   stage2_lr_other: 1.0e-06
   stage2_schedule: cosine
-  stage2_time_budget_s: 60.0
+  stage2_time_budget_s: 180.0
   weight_decay: 0.0
   grad_clip_norm: 0.0
   cosine_floor: 0.01

@@ -147,7 +147,8 @@ class TrainConfig:
 #: ``cpu``: 160x120 (a 20x15 grid of 300 correspondences), batch 8, Adam 3e-4 with cosine
 #: decay, photometric jitter and shifts of up to 24 px; 30 + 10 epochs, about 60 s per epoch
 #: of 400 frames on 2 cores (~40 min for such a scene).
-#: ``demo``: the ``cpu`` recipe cut to 3 + 1 minutes of wall clock, whatever the scene size.
+#: ``demo``: the ``cpu`` recipe cut to 10 + 3 minutes of wall clock, whatever the scene size
+#: (3 + 1 minutes left test poses ~0.5 m off, all below the node's default min_quality).
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
@@ -163,7 +164,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "stage2_epochs": 10, "stage2_schedule": "cosine",
         "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
         "shift_max_px": 24,
-        "stage1_time_budget_s": 180.0, "stage2_time_budget_s": 60.0,
+        "stage1_time_budget_s": 600.0, "stage2_time_budget_s": 180.0,
     },
 }
 
