@@ -14,14 +14,15 @@ SAMPLE_DIR = Path(os.environ.get(
     Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen-sample"))
 
 
-@pytest.fixture
-def sample_dir() -> Path:
-    """The real 7-Scenes sample folder; the test is skipped, with the reason, without it."""
-    if not SAMPLE_DIR.is_dir():
-        pytest.skip(f"7-Scenes sample frames not found at {SAMPLE_DIR} "
-                    "(set STRUCTPOSE_7SCENES_SAMPLE)")
+@pytest.fixture(scope="session")
+def sample() -> Path:
+    """The real 7-Scenes sample folder; the test is skipped, saying why, without it."""
+    if not (SAMPLE_DIR / "TrainSplit.txt").is_file():
+        reason = (f"7-Scenes sample frames not found at {SAMPLE_DIR} "
+                  "(set STRUCTPOSE_7SCENES_SAMPLE)")
+        print(reason)
+        pytest.skip(reason)
     return SAMPLE_DIR
-
 
 def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0) -> Path:
     """Save an untrained (seeded) network as a checkpoint: real file, real loader."""

@@ -436,7 +436,7 @@ def test_message_helpers_fill_rclpy_messages_and_refuse_bad_values() -> None:
     assert np.max(np.abs(rm.pose_matrix(msg.pose) - pose)) < 1e-12
     msg.pose.orientation.w = msg.pose.orientation.x = 0.0
     msg.pose.orientation.y = msg.pose.orientation.z = 0.0
-    with pytest.raises(ValueError, match=r"Pose.orientation \[0.0, 0.0, 0.0, 0.0\]"):
+    with pytest.raises(ValueError, match=r"Pose rotation \[0.0, 0.0, 0.0, 0.0\]"):
         rm.pose_matrix(msg.pose)
     info.k[0] = 0.0
     with pytest.raises(ValueError, match="CameraInfo.k .* is not a pinhole matrix"):

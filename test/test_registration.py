@@ -7,7 +7,6 @@ synthetic views (exact geometry) and on real 7-Scenes frames.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +19,6 @@ from structpose_ros.data.sevenscenes import SceneConfig, SevenScenesScene
 from structpose_ros.data.synthetic import make_room, render_view
 from structpose_ros.geometry import make_pose, quaternion_to_rotation, rotation_error_deg
 
-SAMPLE = Path(os.environ.get(
-    "STRUCTPOSE_7SCENES_SAMPLE",
-    Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen-sample"))
 K_COLOR = SceneConfig().K_color
 K_DEPTH = SceneConfig().K_depth
 
@@ -35,16 +31,6 @@ def _K(f: float, cx: float, cy: float) -> np.ndarray:
 def room():
     """A small synthetic room shared by the tests below."""
     return make_room(seed=5)
-
-
-@pytest.fixture(scope="module")
-def sample() -> Path:
-    """The real sample scene folder; skips (saying why) when it is absent."""
-    if not (SAMPLE / "TrainSplit.txt").is_file():
-        reason = f"7-Scenes sample not found at {SAMPLE} (set STRUCTPOSE_7SCENES_SAMPLE)"
-        print(reason)
-        pytest.skip(reason)
-    return SAMPLE
 
 
 def _look(room, yaw_deg: float, offset=(0.0, 0.0, 0.0)) -> np.ndarray:

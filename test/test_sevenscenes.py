@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
@@ -16,20 +15,6 @@ from structpose_ros.data.sevenscenes import (DatasetError, SceneConfig, SevenSce
                                              load_config, read_depth, read_pose_file,
                                              read_split_file, write_pose_file)
 from structpose_ros.geometry import invert_pose
-
-SAMPLE = Path(os.environ.get(
-    "STRUCTPOSE_7SCENES_SAMPLE",
-    Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen-sample"))
-
-
-@pytest.fixture(scope="module")
-def sample() -> Path:
-    """The real sample scene folder; skips (saying why) when it is absent."""
-    if not (SAMPLE / "TrainSplit.txt").is_file():
-        reason = f"7-Scenes sample not found at {SAMPLE} (set STRUCTPOSE_7SCENES_SAMPLE)"
-        print(reason)
-        pytest.skip(reason)
-    return SAMPLE
 
 
 def _copy_scene(src: Path, dst: Path, frames: dict[str, list[int]]) -> Path:

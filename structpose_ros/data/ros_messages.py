@@ -183,12 +183,19 @@ def pose_stamped(pose: np.ndarray, stamp_ns: int, frame_id: str, msg_factory: An
     return msg
 
 
+def rigid_matrix(position: Any, orientation: Any, what: str = "Pose") -> np.ndarray:
+    """4x4 matrix from x/y/z and x/y/z/w attributes (Pose or Transform fields).
+
+    Refuses a zero or non-finite quaternion and a non-finite position, naming ``what``.
+    """
+    q = np.array([orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
+    t = np.array([position.x, position.y, position.z], dtype=np.float64)
+    if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9 or not np.all(np.isfinite(t)):
+        raise ValueError(f"{what} rotation {q.tolist()} / translation {t.tolist()} is not a "
+                         "rigid transform (needs a finite, non-zero quaternion)")
+    return make_pose(quaternion_to_rotation(q), t)
+
+
 def pose_matrix(pose_msg: Any) -> np.ndarray:
     """4x4 matrix of a ``geometry_msgs/Pose``-like object; refuses a zero or NaN quaternion."""
-    o, p = pose_msg.orientation, pose_msg.position
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    t = np.array([p.x, p.y, p.z], dtype=np.float64)
-    if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9 or not np.all(np.isfinite(t)):
-        raise ValueError(f"Pose.orientation {q.tolist()} / position {t.tolist()} is not a pose "
-                         "(needs a finite, non-zero quaternion and a finite position)")
-    return make_pose(quaternion_to_rotation(q), t)
+    return rigid_matrix(pose_msg.position, pose_msg.orientation, "Pose")

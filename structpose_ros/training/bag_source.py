@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from structpose_ros.data.bag import BagError, BagFrame, BagTopics, iter_messages, read_frames
-from structpose_ros.data.ros_messages import stamp_to_ns
+from structpose_ros.data.ros_messages import rigid_matrix, stamp_to_ns
 from structpose_ros.geometry import (invert_pose, make_pose, quaternion_to_rotation,
                                      rotation_to_quaternion)
 
@@ -147,24 +147,13 @@ class PoseTrack:
 
 def _transform_matrix(tf: Any) -> np.ndarray:
     """4x4 of a ``geometry_msgs/Transform``-like object (translation + rotation quaternion)."""
-    tr, rot = tf.translation, tf.rotation
-    q = np.array([rot.x, rot.y, rot.z, rot.w], dtype=np.float64)
-    t = np.array([tr.x, tr.y, tr.z], dtype=np.float64)
-    if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9 or not np.all(np.isfinite(t)):
-        raise ValueError(f"transform rotation {q.tolist()} / translation {t.tolist()} is not a "
-                         "rigid transform")
-    return make_pose(quaternion_to_rotation(q), t)
+    return rigid_matrix(tf.translation, tf.rotation, "transform")
 
 
 def _pose_msg_matrix(msg: Any, schema: str) -> np.ndarray:
     """Camera-to-frame 4x4 of a pose message of one of :data:`POSE_TYPES`."""
     pose = msg.pose if schema == "geometry_msgs/msg/PoseStamped" else msg.pose.pose
-    o, p = pose.orientation, pose.position
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    t = np.array([p.x, p.y, p.z], dtype=np.float64)
-    if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9 or not np.all(np.isfinite(t)):
-        raise ValueError(f"pose orientation {q.tolist()} / position {t.tolist()} is not a pose")
-    return make_pose(quaternion_to_rotation(q), t)
+    return rigid_matrix(pose.position, pose.orientation, schema)
 
 
 class TfTree:
