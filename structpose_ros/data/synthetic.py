@@ -510,10 +510,12 @@ def _render_and_write(config: SyntheticConfig, stem: str) -> None:
         _WORKER_ROOM[key] = make_room(config.seed, config.texel_m)
     rgb, depth = render_view(_WORKER_ROOM[key], read_pose_file(f"{stem}.pose.txt"), config.K,
                              config.image_size, config.min_range_m, config.max_range_m)
-    if not cv2.imwrite(f"{stem}.color.png", rgb[..., ::-1]):
+    # PNG level 1: lossless like any level, ~25 ms faster per frame than the default 3.
+    if not cv2.imwrite(f"{stem}.color.png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"{stem}.color.png: cannot write")
     mm = np.where(np.isfinite(depth), np.rint(np.nan_to_num(depth) * 1000.0), INVALID_DEPTH_MM)
-    if not cv2.imwrite(f"{stem}.depth.png", np.clip(mm, 0, INVALID_DEPTH_MM).astype(np.uint16)):
+    if not cv2.imwrite(f"{stem}.depth.png", np.clip(mm, 0, INVALID_DEPTH_MM).astype(np.uint16),
+                       [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"{stem}.depth.png: cannot write")
 
 
