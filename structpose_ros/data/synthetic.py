@@ -554,7 +554,9 @@ def write_scene(out: str | Path, config: SyntheticConfig, progress: bool = True,
             _render_and_write(config, stem)
             bar.update()
     else:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        # fork (where there is one) hands the workers the room built above, with no re-import.
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context(method)) as pool:
             for _ in pool.map(partial(_render_and_write, config), stems, chunksize=4):
                 bar.update()
     bar.close()
