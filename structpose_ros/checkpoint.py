@@ -113,6 +113,12 @@ def save_checkpoint(path: str | Path, net: StructPoseNet, camera: CameraModel,
         "camera": camera.to_dict(),
         "extra": extra or {},
     }
+    return atomic_save(payload, path)
+
+
+def atomic_save(payload: dict[str, Any], path: str | Path) -> Path:
+    """``torch.save`` to a temporary file, then rename: a reader never sees half a file."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)

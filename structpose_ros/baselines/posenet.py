@@ -18,7 +18,6 @@ represent, so the shift would teach it a wrong invariance.
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -29,7 +28,7 @@ from torch import nn
 from torchvision.models import resnet34
 from tqdm import tqdm
 
-from structpose_ros.checkpoint import CameraModel, CheckpointError
+from structpose_ros.checkpoint import CameraModel, CheckpointError, atomic_save
 from structpose_ros.evaluation.estimators import Estimate
 from structpose_ros.geometry import make_pose, quaternion_to_rotation, rotation_to_quaternion
 from structpose_ros.inference import check_intrinsics, select_device
@@ -89,11 +88,7 @@ def save_posenet(path: str | Path, net: PoseNetRegressor, camera: CameraModel,
                "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
                "input_size": [camera.width, camera.height], "camera": camera.to_dict(),
                "extra": extra or {}}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+    return atomic_save(payload, path)
 
 
 def is_posenet_checkpoint(path: str | Path) -> bool:
