@@ -94,6 +94,7 @@ class Room:
     axis: np.ndarray               # (F,) intp: the axis the face normal lies along
     sign: np.ndarray               # (F,) float32: the normal is sign * e_axis
     face_light: np.ndarray         # (F,) float32 ambient + directional shading of the face
+    plane: np.ndarray              # (F,) the face's coordinate along its axis, metres
     u0: np.ndarray                 # (F,) float32 metres
     v0: np.ndarray                 # (F,) float32 metres
     sign_u: np.ndarray             # (F,) float32, +1 or -1
@@ -249,6 +250,7 @@ def make_room(seed: int, texel_m: float = 0.006) -> Room:
     all_boxes = np.concatenate([np.stack([lo, hi])[None], boxes])
     rows: list[tuple] = []     # per face: axis, sign, light, u0, v0, sign_u, sign_v, w, h
     textures = []
+    planes: list[float] = []
     wall_faces = [(a, s) for a in (0, 1) for s in (0, 1)]
     window_wall, screen_wall = (wall_faces[i] for i in rng.permutation(4)[:2])
     for b, (blo, bhi) in enumerate(all_boxes):
@@ -271,6 +273,7 @@ def make_room(seed: int, texel_m: float = 0.006) -> Room:
                     windows=int(b == 0 and (axis, side) == window_wall) * int(rng.integers(1, 3)),
                     screens=int(b == 0 and (axis, side) == screen_wall))
                 shading = 0.3 + 0.25 * max(0.0, float(normal @ sun))
+                planes.append((blo, bhi)[side][axis])
                 rows.append((axis, sign, shading, blo[ua] if su > 0 else bhi[ua],
                              blo[va] if sv > 0 else bhi[va], su, sv, w, h))
                 textures.append(np.dstack([tex.astype(np.uint8), valid.astype(np.uint8) * 255]))
@@ -281,6 +284,7 @@ def make_room(seed: int, texel_m: float = 0.006) -> Room:
     col = [np.array([r[k] for r in rows], np.float32) for k in range(1, 9)]
     return Room(lo=lo, hi=hi, boxes=boxes, light=light, texel_m=texel_m,
                 axis=np.array([r[0] for r in rows], np.intp), sign=col[0], face_light=col[1],
+                plane=np.array(planes),
                 u0=col[2], v0=col[3], sign_u=col[4], sign_v=col[5], width=col[6],
                 height=col[7], col0=corners[:, 0].astype(np.float32),
                 row0=corners[:, 1].astype(np.float32), atlas=atlas)
@@ -293,6 +297,14 @@ def _camera_rays(K_key: tuple[float, ...], width: int, height: int) -> np.ndarra
     rays = np.ascontiguousarray(rays.transpose(2, 0, 1), dtype=np.float32)
     rays.flags.writeable = False
     return rays
+
+
+@lru_cache(maxsize=8)
+def _ray_norms(K_key: tuple[float, ...], width: int, height: int) -> np.ndarray:
+    """(H * W,) float32 lengths of the rays of :func:`_camera_rays`."""
+    norms = np.sqrt((_camera_rays(K_key, width, height) ** 2).sum(axis=0)).ravel()
+    norms.flags.writeable = False
+    return norms
 
 
 def _box_window(box: list[list[float]], pose: np.ndarray, K: np.ndarray, width: int,
@@ -353,8 +365,10 @@ def render_view(room: Room, pose_cam_to_world: np.ndarray, K: np.ndarray,
     t_axes = [np.where(d[a] > 0, np.float32(room.hi[a] - o[a]), np.float32(room.lo[a] - o[a]))
               * inv[a] for a in range(3)]
     t = np.minimum(np.minimum(t_axes[0], t_axes[1]), t_axes[2])
-    face = np.where(t_axes[0] == t, (d[0] > 0).astype(np.intp),
-                    np.where(t_axes[1] == t, 2 + (d[1] > 0), 4 + (d[2] > 0)))
+    on0 = t_axes[0] == t
+    on1 = (t_axes[1] == t) & ~on0
+    exits_high = (on0 & (d[0] > 0)) | (on1 & (d[1] > 0)) | (~on0 & ~on1 & (d[2] > 0))
+    face = 4 - 4 * on0.astype(np.intp) - 2 * on1 + exits_high
     # Objects (slab test), each on the image window its corners project to.
     for b, box in enumerate(room.boxes.tolist()):
         window = _box_window(box, pose, K, w, h)
@@ -379,8 +393,9 @@ def render_view(room: Room, pose_cam_to_world: np.ndarray, K: np.ndarray,
         t_win[hit] = tn
         face_win[hit] = 6 * (b + 1) + 2 * axis + side
     t, face = t.ravel(), face.ravel()
-    p = [o[a] + t * d[a].ravel() for a in range(3)]          # world hit points
-    axis, sign = room.axis[face], room.sign[face]
+    dr = d.reshape(3, -1)
+    p = [o[a] + t * dr[a] for a in range(3)]                # world hit points
+    axis = room.axis[face]
     pu = np.where(axis == 0, p[1], p[0])
     pv = np.where(axis == 2, p[1], p[2])
     scale = 1.0 / room.texel_m
@@ -390,17 +405,21 @@ def render_view(room: Room, pose_cam_to_world: np.ndarray, K: np.ndarray,
                  room.height[face] - 1.001)
     texel = cv2.remap(room.atlas, (tu + room.col0[face]).reshape(h, w),
                       (tv + room.row0[face]).reshape(h, w), cv2.INTER_LINEAR)
-
-    def along_normal(v: list[np.ndarray]) -> np.ndarray:
-        return sign * np.where(axis == 0, v[0], np.where(axis == 1, v[1], v[2]))
-
-    to_light = [room.light[a] - p[a] for a in range(3)]   # Lambert, point light + falloff
-    dist2 = to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2
-    lambert = np.maximum(along_normal(to_light), 0.0) / np.sqrt(dist2)
-    shade = room.face_light[face] + 0.6 * lambert / (1.0 + dist2 * (1 / 16.0))
+    # Every term below is a per-face constant or linear in t: a hit point p = o + t d lies
+    # on its face's plane, so n . (light - p) and |n . d| = |plane - o_axis| / t are constants
+    # of the face, and |light - p|^2 = |light - o|^2 - 2 t (light - o) . d + t^2 |d|^2.
+    to_light = room.light - np.asarray(o)
+    facing = np.maximum(room.sign * (room.light[room.axis] - room.plane), 0.0)  # n.(l-p)
+    ray_norm = _ray_norms(tuple(K.ravel()), w, h)                            # |d| = |ray|
+    lx, ly, lz = to_light.tolist()                          # python floats: stay float32
+    lin = lx * dr[0] + ly * dr[1] + lz * dr[2]
+    dist2 = float(to_light @ to_light) + t * (t * ray_norm * ray_norm - 2.0 * lin)
+    dist = np.sqrt(np.maximum(dist2, 1e-6))
+    shade = room.face_light[face] + (0.6 * facing.astype(np.float32))[face] / (
+        dist * (1.0 + dist2 * (1 / 16.0)))
     rgb = cv2.multiply(texel[..., :3], cv2.merge([shade.reshape(h, w)] * 3), dtype=cv2.CV_8U)
-    dr = d.reshape(3, -1)
-    cos_view = np.abs(along_normal(list(dr))) / np.sqrt(dr[0] ** 2 + dr[1] ** 2 + dr[2] ** 2)
+    cos_view = np.abs(room.plane - np.asarray(o)[room.axis]).astype(np.float32)[face] / (
+        t * ray_norm)
     valid = ((texel[..., 3].ravel() >= 128) & (cos_view > 0.1) & (t >= min_range_m)
              & (t <= max_range_m))
     depth = np.where(valid, t, np.nan).astype(np.float32).reshape(h, w)
@@ -500,6 +519,10 @@ def train_test_gap(train_poses: np.ndarray, test_poses: np.ndarray) -> tuple[flo
 
 
 _WORKER_ROOM: dict[tuple[int, float], Room] = {}
+_PNG_COLOR = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+              cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER,
+              cv2.IMWRITE_PNG_FILTER_PAETH]
+_PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 
 
 def _render_and_write(config: SyntheticConfig, stem: str) -> None:
@@ -510,12 +533,13 @@ def _render_and_write(config: SyntheticConfig, stem: str) -> None:
         _WORKER_ROOM[key] = make_room(config.seed, config.texel_m)
     rgb, depth = render_view(_WORKER_ROOM[key], read_pose_file(f"{stem}.pose.txt"), config.K,
                              config.image_size, config.min_range_m, config.max_range_m)
-    # PNG level 1: lossless like any level, ~25 ms faster per frame than the default 3.
-    if not cv2.imwrite(f"{stem}.color.png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+    # Lossless PNG, tuned for speed (about 25 ms a frame instead of 50 at the default level
+    # 3) at about the default level's file size.
+    if not cv2.imwrite(f"{stem}.color.png", rgb[..., ::-1], _PNG_COLOR):
         raise OSError(f"{stem}.color.png: cannot write")
     mm = np.where(np.isfinite(depth), np.rint(np.nan_to_num(depth) * 1000.0), INVALID_DEPTH_MM)
     if not cv2.imwrite(f"{stem}.depth.png", np.clip(mm, 0, INVALID_DEPTH_MM).astype(np.uint16),
-                       [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+                       _PNG_DEPTH):
         raise OSError(f"{stem}.depth.png: cannot write")
 
 
