@@ -16,8 +16,11 @@ from structpose_ros.baselines.posenet import (PoseNetEstimator, kendall_loss, lo
                                               train_posenet)
 from structpose_ros.cli import main
 from structpose_ros.evaluation.estimators import StructposeEstimator
-from structpose_ros.evaluation.evaluate import evaluate, select_examples, write_outputs
+from structpose_ros.evaluation.evaluate import (covariance_summary, evaluate, select_examples,
+                                                write_outputs)
 from structpose_ros.inference import Relocalizer
+from structpose_ros.pose_covariance import (DEFAULT_COVARIANCE_SCALE, FLOOR_STD_M,
+                                            CovarianceScale, pose_error_vectors, raw_covariance)
 from structpose_ros.training import config as tc
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import TrainingData, resize_rgb
@@ -67,6 +70,37 @@ def test_evaluation_rows_match_the_relocalizer_and_outputs_are_written(scene, ch
     chosen = select_examples(result, 3)
     errors = sorted(result.position_errors)
     assert [e.position_error_m for e in chosen] == [errors[0], errors[2], errors[3]]
+
+
+def test_evaluation_reports_the_published_covariance_of_each_posed_frame(scene, checkpoint):
+    result = evaluate(StructposeEstimator(checkpoint), FrameSource(scene, SourceConfig("test")),
+                      progress=False, min_quality=0.0)
+    reloc = Relocalizer(checkpoint, device="cpu", log=lambda m: None)
+    frame = next(iter(FrameSource(scene, SourceConfig("test"))))
+    pred = reloc.predict(frame.rgb, frame.K)
+    raw = raw_covariance(pred.cam_coords, pred.scene_coords, pred.weights,
+                         pred.pose_cam_to_world)
+    e = pose_error_vectors(pred.pose_cam_to_world, frame.pose_cam_to_world)[0]
+    C = DEFAULT_COVARIANCE_SCALE.position * raw.position + FLOOR_STD_M ** 2 * np.eye(3)
+    assert result.rows[0]["cov_mahalanobis_sq_position"] == pytest.approx(
+        e @ np.linalg.solve(C, e), rel=1e-6)
+    assert result.summary["covariance"]["frames"] == 4
+    assert result.summary["covariance"]["position"]["scale"] == DEFAULT_COVARIANCE_SCALE.position
+
+
+def test_covariance_summary_passes_a_calibrated_covariance_and_fails_one_shrunk_by_1_over_n():
+    rng = np.random.default_rng(3)
+    n = 600
+    A = rng.standard_normal((n, 3, 3)) * np.exp(rng.uniform(-3, 0, n))[:, None, None]
+    sigma = A @ A.transpose(0, 2, 1) + 1e-4 * np.eye(3)
+    errors = np.einsum("nij,nj->ni", np.linalg.cholesky(sigma), rng.standard_normal((n, 3)))
+    frames = {"position": (errors, sigma / 4.0), "rotation": (errors, sigma / 4.0)}
+    good = covariance_summary(frames, CovarianceScale(4.0, 4.0), 0.1)["position"]
+    assert 0.92 <= good["coverage_95"] <= 0.98
+    assert 0.92 <= good["held_out_coverage_95"] <= 0.98
+    assert good["held_out_scales"] == pytest.approx([4.0, 4.0], rel=0.25)
+    shrunk = covariance_summary(frames, CovarianceScale(4.0 / 1000, 4.0), 0.1)["position"]
+    assert shrunk["coverage_95"] < 0.2
 
 
 def test_uniform_weights_ablation_changes_only_the_weights(scene, checkpoint):

@@ -11,7 +11,10 @@
    stage alone (no pose stage), PnP-RANSAC on structpose's scene coordinates and PoseNet,
    plus structpose on every 8th training frame (how much it overfits), and prints one table
    with the pass / fail of the claims: structpose's median position and rotation errors at
-   most half of PoseNet's, and learned weights better than uniform on both medians.
+   most half of PoseNet's, learned weights better than uniform on both medians, and the
+   published covariance's 95% ellipsoid holding 80-99% of the test frames' position errors
+   (with the held-out two-fold calibration beside it, :mod:`structpose_ros.evaluation.
+   evaluate`).
 
 Full run: about 80 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
 scene and 45 s per method, a smoke run of the whole harness in under 5 minutes whose numbers
@@ -118,8 +121,8 @@ def run(args: argparse.Namespace) -> int:
 
     from structpose_ros.baselines.posenet import PoseNetEstimator, train_posenet
     from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
-    from structpose_ros.evaluation.evaluate import (jsonable, evaluate, format_summary,
-                                                    write_outputs)
+    from structpose_ros.evaluation.evaluate import (evaluate, format_covariance,
+                                                    format_summary, jsonable, write_outputs)
     from structpose_ros.evaluation.plots import cumulative_error_plot
     from structpose_ros.inference import select_device
     from structpose_ros.training.config import profile
@@ -206,7 +209,15 @@ def run(args: argparse.Namespace) -> int:
              f"training: cpu profile, {budget_s / 60:.1f} min each; structpose "
              f"{result.epochs} epochs per stage, device {dev}",
              "", table, ""]
+    cov = sp.get("covariance")
+    if cov:
+        share = cov["position"]["coverage_95"]
+        checks["published covariance: 80-99% of position errors inside its 95% ellipsoid"] = (
+            0.80 <= share <= 0.99)
     lines += [f"  [{'PASS' if ok else 'FAIL'}] {name}" for name, ok in checks.items()]
+    if cov:
+        lines += ["", "covariance calibration (structpose, test frames):"]
+        lines += format_covariance(cov)
     lines += ["", "columns: sc err = median scene-coordinate error over valid cells; corr = "
               "weighted correspondence error |R_gt p + t_gt - s| under the true pose; "
               "rho = Spearman of quality with position error",

@@ -3,7 +3,8 @@
 An estimator is called with an RGB image and its K (any size) and returns an
 :class:`Estimate`: camera-to-world pose, success, a quality figure (higher = more
 trustworthy, NaN when the method has none) and, where the method has them, its 1/8 maps
-for the example figures and per-stage diagnostics.
+for the example figures and per-stage diagnostics, and the uncalibrated covariance blocks
+of :mod:`structpose_ros.pose_covariance` (structpose with its learned weights only).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import numpy as np
 from structpose_ros.baselines.pnp import PnPConfig, pnp_ransac_pose
 from structpose_ros.checkpoint import Checkpoint
 from structpose_ros.inference import Relocalizer
+from structpose_ros.pose_covariance import (CovarianceError, CovarianceScale, RawCovariance,
+                                            raw_covariance, resolve_covariance_scale)
 
 
 @dataclass
@@ -32,6 +35,7 @@ class Estimate:
     quality: float
     K_input: np.ndarray | None = None
     maps: dict[str, np.ndarray] = field(default_factory=dict)
+    cov_raw: RawCovariance | None = None
 
 
 class Estimator(Protocol):
@@ -54,6 +58,8 @@ class StructposeEstimator:
     """The structpose model through :class:`Relocalizer` (the runtime path).
 
     ``uniform_weights`` runs the no-weighting ablation (all weights 1).
+    ``covariance_scale``: the factors the node would publish the covariance with (the
+    checkpoint's, else the built-in default).
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
@@ -62,12 +68,21 @@ class StructposeEstimator:
         self.uniform_weights = uniform_weights
         self.name = name or ("structpose (uniform weights)" if uniform_weights else "structpose")
         self.input_size = self.reloc.input_size
+        self.covariance_scale: CovarianceScale = resolve_covariance_scale(
+            0.0, 0.0, self.reloc.checkpoint.extra)[0]
 
     def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
         """Predict one frame."""
         pred = self.reloc.predict(rgb, K, uniform_weights=self.uniform_weights)
+        cov = None
+        if pred.ok and not self.uniform_weights:
+            try:
+                cov = raw_covariance(pred.cam_coords, pred.scene_coords, pred.weights,
+                                     pred.pose_cam_to_world)
+            except CovarianceError:
+                cov = None
         return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
-                        _maps(pred))
+                        _maps(pred), cov)
 
 
 class PnPEstimator:

@@ -16,10 +16,17 @@ grid (:mod:`structpose_ros.training.targets`), and per-stage diagnostics:
   coordinates predicted), or the scene points are the true ones (only the depth predicted),
   over the cells with valid depth - which branch limits the pose.
 
+Covariance calibration (structpose with learned weights): over the frames the node would
+publish (quality >= ``min_quality``), the share whose camera position (rotation) error lies
+inside the 95% ellipsoid of the published covariance (``cov_mahalanobis_sq_position`` per
+frame; the checkpoint's scale factors, else the built-in default), and the same share when
+the factors are fitted on one half of the frames and checked on the other, both ways round
+(what ``structpose calibrate`` on a held-out sequence gives).
+
 Summary (``summary.json``, printed): medians, 5 cm / 5 deg and 10 cm / 10 deg shares, means,
 depth accuracy, the failure-awareness table (:func:`structpose_ros.evaluation.metrics.
-failure_awareness`) and the diagnostics' medians over frames. Figures: ``cumulative_errors.png``
-and ``examples.png``.
+failure_awareness`), the covariance calibration and the diagnostics' medians over frames.
+Figures: ``cumulative_errors.png`` and ``examples.png``.
 """
 
 from __future__ import annotations
@@ -42,6 +49,10 @@ from structpose_ros.evaluation.plots import ExampleFrame, cumulative_error_plot,
 from structpose_ros.geometry import (output_intrinsics, pose_errors, resize_intrinsics,
                                      rotation_to_quaternion, unproject)
 from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.node_config import DEFAULT_MIN_QUALITY
+from structpose_ros.pose_covariance import (FLOOR_STD_M, FLOOR_STD_RAD, CovarianceScale,
+                                            covariance_coverage, fit_covariance_scale,
+                                            mahalanobis_sq, pose_error_vectors)
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource
@@ -50,8 +61,9 @@ FRAME_COLUMNS = ["frame", "stamp_ns", "ok", "position_error_m", "rotation_error_
                  "time_s", "depth_mae_m", "depth_within_0.125m", "depth_within_0.25m",
                  "depth_within_0.5m", "scene_coord_error_median_m", "gt_endpoint_error_median_m",
                  "gt_endpoint_error_weighted_m", "oracle_depth_position_error_m",
-                 "oracle_scene_position_error_m", "est_x", "est_y", "est_z", "est_qx", "est_qy",
-                 "est_qz", "est_qw", "gt_x", "gt_y", "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw"]
+                 "oracle_scene_position_error_m", "cov_mahalanobis_sq_position", "est_x",
+                 "est_y", "est_z", "est_qx", "est_qy", "est_qz", "est_qw", "gt_x", "gt_y",
+                 "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw"]
 #: Largest width of the images kept for the example figure (pixels).
 EXAMPLE_WIDTH = 320
 
@@ -64,6 +76,9 @@ class EvaluationResult:
     rows: list[dict[str, Any]]
     summary: dict[str, Any]
     examples: list[ExampleFrame] = field(default_factory=list)
+    #: Published frames with a covariance: (errors (n, 3), raw blocks (n, 3, 3)) for
+    #: "position" (metres) and "rotation" (radians).
+    covariance: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @property
     def position_errors(self) -> np.ndarray:
@@ -85,12 +100,16 @@ def _pose_fields(prefix: str, pose: np.ndarray | None) -> dict[str, float]:
 
 
 def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
-             uniform_weights: bool = False) -> EvaluationResult:
+             uniform_weights: bool = False, min_quality: float = DEFAULT_MIN_QUALITY
+             ) -> EvaluationResult:
     """Run ``estimator`` on every frame of ``source`` (which must have poses).
 
-    ``uniform_weights`` tells the diagnostics that the estimator aligned with w = 1.
+    ``uniform_weights`` tells the diagnostics that the estimator aligned with w = 1;
+    ``min_quality``: the node's threshold, for the covariance calibration.
     """
     rows: list[dict[str, Any]] = []
+    cov_frames: dict[str, tuple[list, list]] = {"position": ([], []), "rotation": ([], [])}
+    scale = getattr(estimator, "covariance_scale", None)
     material: list[ExampleFrame] = []
     depth_acc = mt.DepthAccumulator()
     size = tuple(estimator.input_size)
@@ -142,6 +161,15 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
                                          np.ones_like(maps["weights"]) if uniform_weights
                                          else maps["weights"], maps["endpoint_error_m"], pos,
                                          rot))
+        if est.cov_raw is not None and scale is not None and est.quality >= min_quality:
+            errors = pose_error_vectors(est.pose_cam_to_world, gt)
+            for (e, c), err, raw in zip(cov_frames.values(), errors,
+                                        (est.cov_raw.position, est.cov_raw.rotation)):
+                e.append(err)
+                c.append(raw)
+            row["cov_mahalanobis_sq_position"] = float(mahalanobis_sq(
+                errors[0][None], _published(cov_frames["position"][1][-1:], scale.position,
+                                            FLOOR_STD_M))[0])
         row.update(_pose_fields("est", est.pose_cam_to_world if est.ok else None))
         row.update(_pose_fields("gt", gt))
         rows.append(row)
@@ -150,9 +178,40 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
     bar.close()
     if not rows:
         raise ValueError(f"{source.describe()}: no frames with a ground-truth pose to evaluate")
-    result = EvaluationResult(estimator.name, rows, {}, material)
+    result = EvaluationResult(estimator.name, rows, {}, material, {
+        k: (np.array(e).reshape(-1, 3), np.array(c).reshape(-1, 3, 3))
+        for k, (e, c) in cov_frames.items()})
     result.summary = summarise(result, depth_acc, source.describe())
+    if scale is not None and len(result.covariance["position"][0]) >= 4:
+        result.summary["covariance"] = covariance_summary(result.covariance, scale, min_quality)
     return result
+
+
+def _published(raw: Any, k: float, floor_std: float) -> np.ndarray:
+    """Blocks of the published covariance from raw blocks (n, 3, 3): k raw + floor^2 I."""
+    return k * np.asarray(raw, dtype=np.float64) + floor_std ** 2 * np.eye(3)
+
+
+def covariance_summary(frames: dict[str, tuple[np.ndarray, np.ndarray]],
+                       scale: CovarianceScale, min_quality: float) -> dict[str, Any]:
+    """How well the published covariance's 95% ellipsoids hold the errors (module docstring).
+
+    ``frames``: per block ("position", "rotation"), errors (n, 3) and raw blocks (n, 3, 3).
+    """
+    out: dict[str, Any] = {"frames": int(len(frames["position"][0])), "min_quality": min_quality}
+    for name, floor in (("position", FLOOR_STD_M), ("rotation", FLOOR_STD_RAD)):
+        e, c = frames[name]
+        k = getattr(scale, name)
+        half = len(e) // 2
+        first, second = slice(0, half), slice(half, None)
+        k_first = fit_covariance_scale(e[first], c[first])
+        k_second = fit_covariance_scale(e[second], c[second])
+        inside = (covariance_coverage(e[second], _published(c[second], k_first, floor))
+                  * (len(e) - half) + covariance_coverage(
+                      e[first], _published(c[first], k_second, floor)) * half) / len(e)
+        out[name] = {"scale": k, "coverage_95": covariance_coverage(e, _published(c, k, floor)),
+                     "held_out_scales": [k_first, k_second], "held_out_coverage_95": inside}
+    return out
 
 
 def _kabsch_position_error(cam: np.ndarray, scene: np.ndarray, weights: np.ndarray,
@@ -188,6 +247,19 @@ def summarise(result: EvaluationResult, depth_acc: mt.DepthAccumulator | None = 
         "gt_endpoint_error_weighted_m", "oracle_depth_position_error_m",
         "oracle_scene_position_error_m", "time_s")}
     return summary
+
+
+def format_covariance(c: dict[str, Any]) -> list[str]:
+    """Printable lines of :func:`covariance_summary`."""
+    lines = [f"  covariance          {c['frames']} frames with quality >= "
+             f"{c['min_quality']:g}; share inside the 95% ellipsoid:"]
+    for name in ("position", "rotation"):
+        b = c[name]
+        lines.append(f"    {name:<8}  published (scale {b['scale']:.3g}) "
+                     f"{100 * b['coverage_95']:.1f} %; fitted on one half, checked on the "
+                     f"other (scales {b['held_out_scales'][0]:.3g}, "
+                     f"{b['held_out_scales'][1]:.3g}) {100 * b['held_out_coverage_95']:.1f} %")
+    return lines
 
 
 def select_examples(result: EvaluationResult, count: int = 4) -> list[ExampleFrame]:
@@ -265,6 +337,8 @@ def format_summary(s: dict[str, Any]) -> str:
             lines.append(f"    refuse worst {100 * r['refused']:3.0f} %: {r['kept']:4d} kept, "
                          f"median {r['median_position_m']:.3f} m, p90 "
                          f"{r['p90_position_m']:.3f} m, median {r['median_rotation_deg']:.2f} deg")
+    if s.get("covariance"):
+        lines += format_covariance(s["covariance"])
     dg = s.get("diagnostics", {})
     if dg:
         lines.append(f"  diagnostics         scene-coord error "
