@@ -210,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
              f"{result.epochs} epochs per stage, device {dev}",
              "", table, ""]
     cov = sp.get("covariance")
-    if cov:
+    if cov and "position" in cov:
         share = cov["position"]["coverage_95"]
         checks["published covariance: 80-99% of position errors inside its 95% ellipsoid"] = (
             0.80 <= share <= 0.99)

@@ -182,7 +182,7 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
         k: (np.array(e).reshape(-1, 3), np.array(c).reshape(-1, 3, 3))
         for k, (e, c) in cov_frames.items()})
     result.summary = summarise(result, depth_acc, source.describe())
-    if scale is not None and len(result.covariance["position"][0]) >= 4:
+    if scale is not None:
         result.summary["covariance"] = covariance_summary(result.covariance, scale, min_quality)
     return result
 
@@ -197,8 +197,11 @@ def covariance_summary(frames: dict[str, tuple[np.ndarray, np.ndarray]],
     """How well the published covariance's 95% ellipsoids hold the errors (module docstring).
 
     ``frames``: per block ("position", "rotation"), errors (n, 3) and raw blocks (n, 3, 3).
+    With fewer than 4 frames only the count is given.
     """
     out: dict[str, Any] = {"frames": int(len(frames["position"][0])), "min_quality": min_quality}
+    if out["frames"] < 4:
+        return out
     for name, floor in (("position", FLOOR_STD_M), ("rotation", FLOOR_STD_RAD)):
         e, c = frames[name]
         k = getattr(scale, name)
@@ -251,8 +254,10 @@ def summarise(result: EvaluationResult, depth_acc: mt.DepthAccumulator | None = 
 
 def format_covariance(c: dict[str, Any]) -> list[str]:
     """Printable lines of :func:`covariance_summary`."""
-    lines = [f"  covariance          {c['frames']} frames with quality >= "
-             f"{c['min_quality']:g}; share inside the 95% ellipsoid:"]
+    head = f"  covariance          {c['frames']} frames with quality >= {c['min_quality']:g}"
+    if "position" not in c:
+        return [head + " (too few to measure the calibration)"]
+    lines = [head + "; share inside the 95% ellipsoid:"]
     for name in ("position", "rotation"):
         b = c[name]
         lines.append(f"    {name:<8}  published (scale {b['scale']:.3g}) "
