@@ -6,7 +6,7 @@
    and rotation gap; the benchmark refuses to run below 5 cm / 3 deg).
 2. Trains structpose with the ``cpu`` profile and the PoseNet-style baseline on the same
    prepared frames with the same wall-clock budget each (structpose: 3/4 geometry stage, 1/4
-   pose stage).
+   pose stage; the budget, not the profile's epoch counts, ends each stage).
 3. Evaluates on the test sequence: structpose, the uniform-weights ablation, the geometry
    stage alone (no pose stage), PnP-RANSAC on structpose's scene coordinates and PoseNet,
    plus structpose on every 8th training frame (how much it overfits), and prints one table
@@ -39,6 +39,8 @@ QUICK = {"train_frames": 24, "train_sequences": 2, "test_frames": 12, "test_sequ
 MIN_GAP = (0.05, 3.0)
 #: Share of the structpose budget given to the geometry stage (the rest: pose stage).
 GEOMETRY_SHARE = 0.75
+#: Epoch cap of each structpose stage: high enough that the time budget always ends it.
+BUDGET_EPOCHS = 10_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -146,8 +148,11 @@ def run(args: argparse.Namespace) -> int:
     if gap[0] < MIN_GAP[0] or gap[1] < MIN_GAP[1]:
         print(f"benchmark invalid: the gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
         return 1
+    # The budget, not the profile's epoch counts, ends each stage (and drives its cosine
+    # schedule), so structpose trains exactly as long as PoseNet does.
     config = profile("cpu").replace(
         seed=args.seed, backbone_weights=args.backbone_weights,
+        stage1_epochs=BUDGET_EPOCHS, stage2_epochs=BUDGET_EPOCHS,
         stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
         stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
     data = TrainingData(FrameSource(scene, SourceConfig(split="train")), config.input_size,

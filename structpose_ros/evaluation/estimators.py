@@ -59,7 +59,7 @@ class StructposeEstimator:
 
     ``uniform_weights`` runs the no-weighting ablation (all weights 1).
     ``covariance_scale``: the factors the node would publish the covariance with (the
-    checkpoint's, else the built-in default).
+    checkpoint's, else the built-in default); None for the ablation, which has no covariance.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
@@ -68,8 +68,8 @@ class StructposeEstimator:
         self.uniform_weights = uniform_weights
         self.name = name or ("structpose (uniform weights)" if uniform_weights else "structpose")
         self.input_size = self.reloc.input_size
-        self.covariance_scale: CovarianceScale = resolve_covariance_scale(
-            0.0, 0.0, self.reloc.checkpoint.extra)[0]
+        self.covariance_scale: CovarianceScale | None = None if uniform_weights else \
+            resolve_covariance_scale(0.0, 0.0, self.reloc.checkpoint.extra)[0]
 
     def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
         """Predict one frame."""
