@@ -51,8 +51,8 @@ from structpose_ros.geometry import (output_intrinsics, pose_errors, resize_intr
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.node_config import DEFAULT_MIN_QUALITY
 from structpose_ros.pose_covariance import (FLOOR_STD_M, FLOOR_STD_RAD, CovarianceScale,
-                                            covariance_coverage, fit_covariance_scale,
-                                            mahalanobis_sq, pose_error_vectors)
+                                            calibrate, covariance_coverage, mahalanobis_sq,
+                                            pose_error_vectors)
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource
@@ -168,7 +168,7 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
                 e.append(err)
                 c.append(raw)
             row["cov_mahalanobis_sq_position"] = float(mahalanobis_sq(
-                errors[0][None], _published(cov_frames["position"][1][-1:], scale.position,
+                errors[0][None], _published(est.cov_raw.position[None], scale.position,
                                             FLOOR_STD_M))[0])
         row.update(_pose_fields("est", est.pose_cam_to_world if est.ok else None))
         row.update(_pose_fields("gt", gt))
@@ -206,14 +206,12 @@ def covariance_summary(frames: dict[str, tuple[np.ndarray, np.ndarray]],
         e, c = frames[name]
         k = getattr(scale, name)
         half = len(e) // 2
-        first, second = slice(0, half), slice(half, None)
-        k_first = fit_covariance_scale(e[first], c[first])
-        k_second = fit_covariance_scale(e[second], c[second])
-        inside = (covariance_coverage(e[second], _published(c[second], k_first, floor))
-                  * (len(e) - half) + covariance_coverage(
-                      e[first], _published(c[first], k_second, floor)) * half) / len(e)
+        a, b = slice(0, half), slice(half, None)
+        ab, ba = calibrate(e[a], c[a], e[b], c[b]), calibrate(e[b], c[b], e[a], c[a])
+        inside = (ab.check_coverage * ab.check_frames + ba.check_coverage * ba.check_frames
+                  ) / len(e)
         out[name] = {"scale": k, "coverage_95": covariance_coverage(e, _published(c, k, floor)),
-                     "held_out_scales": [k_first, k_second], "held_out_coverage_95": inside}
+                     "held_out_scales": [ab.scale, ba.scale], "held_out_coverage_95": inside}
     return out
 
 
