@@ -206,19 +206,25 @@ class TfTree:
             raise BagError(f"tf: frames {source!r} and {target!r} are not connected (roots "
                            f"{up_src[-1]!r} and {up_tgt[-1]!r}); frames known: "
                            f"{sorted(set(self.parent) | set(self.parent.values()))}")
-        T_common_src = np.eye(4)
-        for child in up_src[:up_src.index(common)]:
-            edge = self._edge(child, stamp_ns, max_gap_ns)
-            if edge is None:
-                return None
-            T_common_src = edge @ T_common_src
-        T_common_tgt = np.eye(4)
-        for child in up_tgt[:up_tgt.index(common)]:
-            edge = self._edge(child, stamp_ns, max_gap_ns)
-            if edge is None:
-                return None
-            T_common_tgt = edge @ T_common_tgt
+        T_common_src = self._compose(up_src[:up_src.index(common)], stamp_ns, max_gap_ns)
+        T_common_tgt = self._compose(up_tgt[:up_tgt.index(common)], stamp_ns, max_gap_ns)
+        if T_common_src is None or T_common_tgt is None:
+            return None
         return invert_pose(T_common_tgt) @ T_common_src
+
+    def _compose(self, children: list[str], stamp_ns: int, max_gap_ns: int) -> np.ndarray | None:
+        """Pose of ``children[0]`` in the parent of ``children[-1]``, or None.
+
+        Each child's parent is the next child; None where an edge has no transform near the
+        stamp.
+        """
+        T = np.eye(4)
+        for child in children:
+            edge = self._edge(child, stamp_ns, max_gap_ns)
+            if edge is None:
+                return None
+            T = edge @ T
+        return T
 
 
 # ----------------------------------------------------------------------------- pose reading
