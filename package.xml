@@ -12,11 +12,18 @@
   <maintainer email="structpose@example.com">structpose_ros developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- ROS packages the code imports (test/test_package_xml.py keeps this list in line) and
+       the message packages their messages are built of. -->
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>geometry_msgs</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <!-- Python libraries; mcap and mcap-ros2-support have no rosdep key and come from pip
+       (setup.py install_requires). -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-torch</exec_depend>

@@ -44,8 +44,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "structpose = structpose_ros.cli:main",
-            "relocalize = structpose_ros.node:main",
+            "structpose = structpose_ros.tools.cli:main",
+            "relocalize = structpose_ros.node.main:main",
         ],
     },
 )

@@ -1,5 +1,5 @@
 # Parameters of the structpose_ros 'relocalize' node, with their defaults.
-# Generated from structpose_ros/node_config.py (PARAMETERS); a test keeps them equal.
+# Generated from structpose_ros/node/config.py (PARAMETERS); a test keeps them equal.
 # Use: relocalize --ros-args --params-file config/relocalize.yaml -p model_path:=model.pt
 # Parameters marked (read-only) are fixed when the node starts; the others can be
 # changed at run time (ros2 param set), and a bad value is refused by name.
@@ -26,7 +26,7 @@
     # below this publish no pose; they are counted as low_quality.
     min_quality: 0.1
     # Calibration factor k_pos of the position block of the published covariance, k_pos * S (see
-    # structpose_ros.pose_covariance). 0: the checkpoint's fitted value (extra.covariance_scale,
+    # structpose_ros.core.covariance). 0: the checkpoint's fitted value (extra.covariance_scale,
     # written by 'structpose calibrate'), else the built-in default.
     position_covariance_scale: 0.0
     # Calibration factor k_rot of the rotation block, k_rot * C_rot; 0: the checkpoint's, else

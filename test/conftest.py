@@ -29,8 +29,9 @@ def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int =
     import numpy as np
     import torch
 
-    from structpose_ros.checkpoint import CameraModel, save_checkpoint
-    from structpose_ros.geometry import resize_intrinsics
+    from structpose_ros.core.camera import CameraModel
+    from structpose_ros.core.geometry import resize_intrinsics
+    from structpose_ros.model.checkpoint import save_checkpoint
     from structpose_ros.model.config import ModelConfig
     from structpose_ros.model.network import StructPoseNet
 

@@ -15,23 +15,28 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from structpose_ros.data import ros_messages as rm
-from structpose_ros.data import ros_schemas
-from structpose_ros.data.bag import (
-    DEFAULT_QOS,
+from structpose_ros.bag import schemas as ros_schemas
+from structpose_ros.bag.reader import (
     BagError,
-    BagTopics,
-    BagWriter,
     PairingStats,
-    add_frame_topics,
     bag_files,
-    depth_to_mm,
     iter_messages,
     read_frames,
+)
+from structpose_ros.bag.writer import (
+    DEFAULT_QOS,
+    BagWriter,
+    add_frame_topics,
+    depth_to_mm,
     write_frame,
 )
-from structpose_ros.data.image_conv import numpy_to_image
-from structpose_ros.geometry import make_pose, quaternion_to_rotation
+from structpose_ros.core.geometry import make_pose, quaternion_to_rotation
+from structpose_ros.msgs import builders as mb
+from structpose_ros.msgs import types as rm
+from structpose_ros.msgs.checks import check_camera_info
+from structpose_ros.msgs.images import numpy_to_image
+from structpose_ros.msgs.poses import pose_matrix
+from structpose_ros.msgs.topics import FrameTopics
 
 H, W = 24, 32
 K = np.array([[40.0, 0.0, 15.5], [0.0, 41.0, 11.5], [0.0, 0.0, 1.0]])
@@ -57,8 +62,8 @@ def make_frames(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.
     return out
 
 
-def write_bag(path: Path, frames: list, topics: BagTopics | None = None, **kw) -> Path:
-    topics = BagTopics() if topics is None else topics
+def write_bag(path: Path, frames: list, topics: FrameTopics | None = None, **kw) -> Path:
+    topics = FrameTopics() if topics is None else topics
     with BagWriter(path, **kw) as writer:
         add_frame_topics(writer, topics)
         for i, (rgb, depth, pose) in enumerate(frames):
@@ -305,7 +310,7 @@ def test_flipped_bytes_never_give_wrong_frames(bag: Path, frames: list, tmp_path
 
 def test_pairing_waits_for_partners_and_counts_the_unpaired(tmp_path: Path) -> None:
     (rgb, depth, pose), = make_frames(1)
-    topics = BagTopics()
+    topics = FrameTopics()
     path = tmp_path / "pairing.mcap"
     frame = "camera_color_optical_frame"
     with BagWriter(path) as w:
@@ -318,9 +323,9 @@ def test_pairing_waits_for_partners_and_counts_the_unpaired(tmp_path: Path) -> N
 
         for t in (T0 - 1, T0, T0 + DT):  # depth and pose first, image last: still paired
             if t == T0:  # the only camera info: too late for the frame at T0 - 1
-                w.write(topics.camera_info, rm.camera_info(K, W, H, T0, frame), T0)
+                w.write(topics.camera_info, mb.camera_info(K, W, H, T0, frame), T0)
             w.write(topics.depth, dep(t), t)
-            w.write(topics.pose, rm.pose_stamped(pose, t, "map"), t)
+            w.write(topics.pose, mb.pose_stamped(pose, t, "map"), t)
             w.write(topics.image, img(t), t)
         w.write(topics.image, img(T0 + 2 * DT), T0 + 2 * DT)  # no depth, no pose
         w.write(topics.depth, dep(T0 + 3 * DT), T0 + 3 * DT)  # no image
@@ -336,7 +341,7 @@ def test_pairing_waits_for_partners_and_counts_the_unpaired(tmp_path: Path) -> N
 
 def test_bag_without_depth_and_pose_topics_gives_frames_without_them(frames: list,
                                                                      tmp_path: Path) -> None:
-    topics = BagTopics(depth=None, pose=None)
+    topics = FrameTopics(depth=None, pose=None)
     path = write_bag(tmp_path / "rgb_only.mcap", frames[:2], topics)
     got = list(read_frames(path))  # default topics: depth and pose are simply absent
     assert len(got) == 2 and got[0].depth_m is None and got[0].pose_cam_to_world is None
@@ -345,20 +350,20 @@ def test_bag_without_depth_and_pose_topics_gives_frames_without_them(frames: lis
 
 def test_bag_without_the_image_topic_is_refused_by_name(bag: Path) -> None:
     with pytest.raises(BagError, match="no topic /cam/image"):
-        list(read_frames(bag, BagTopics(image="/cam/image")))
+        list(read_frames(bag, FrameTopics(image="/cam/image")))
 
 
 def test_depth_in_another_frame_is_refused_as_unregistered(frames: list, tmp_path: Path) -> None:
     rgb, depth, pose = frames[0]
-    topics = BagTopics()
+    topics = FrameTopics()
     path = tmp_path / "unregistered.mcap"
     with BagWriter(path) as w:
         add_frame_topics(w, topics)
-        w.write(topics.camera_info, rm.camera_info(K, W, H, T0, "color"), T0)
+        w.write(topics.camera_info, mb.camera_info(K, W, H, T0, "color"), T0)
         w.write(topics.image, numpy_to_image(rgb, "rgb8", stamp=T0, frame_id="color"), T0)
         w.write(topics.depth, numpy_to_image(depth_to_mm(depth), "16UC1", stamp=T0,
                                              frame_id="depth"), T0)
-        w.write(topics.pose, rm.pose_stamped(pose, T0, "map"), T0)
+        w.write(topics.pose, mb.pose_stamped(pose, T0, "map"), T0)
     with pytest.raises(BagError, match="depth Image.header.frame_id 'depth' is not the colour"):
         list(read_frames(path))
 
@@ -415,7 +420,7 @@ def test_bag_written_by_rosbags_reads_with_other_encodings(frames: list, tmp_pat
             writer.write(conn, 7_000_000_009, store.serialize_cdr(msg, msg.__msgtype__))
     bag, = out.glob("*.mcap")
     assert bag_files(out) == [bag]  # the folder, via its metadata.yaml
-    frame, = read_frames(out, BagTopics(pose=None))
+    frame, = read_frames(out, FrameTopics(pose=None))
     assert (frame.stamp_ns, frame.frame_id, frame.pose_cam_to_world) == (7_000_000_009, "cam",
                                                                          None)
     np.testing.assert_array_equal(frame.rgb, rgb)
@@ -426,23 +431,23 @@ def test_bag_written_by_rosbags_reads_with_other_encodings(frames: list, tmp_pat
 def test_message_helpers_fill_rclpy_messages_and_refuse_bad_values() -> None:
     sensor = pytest.importorskip("sensor_msgs.msg")
     geometry = pytest.importorskip("geometry_msgs.msg")
-    info = rm.camera_info(K, W, H, T0 + 5, "cam", msg_factory=sensor.CameraInfo)
+    info = mb.camera_info(K, W, H, T0 + 5, "cam", msg_factory=sensor.CameraInfo)
     assert type(info) is sensor.CameraInfo and info.header.stamp.nanosec == 5
-    np.testing.assert_array_equal(rm.camera_info_K(info), K)
+    np.testing.assert_array_equal(check_camera_info(info, W, H, 'cam')[0], K)
     np.testing.assert_array_equal(np.asarray(info.p).reshape(3, 4)[:, :3], K)
     pose = make_frames(1)[0][2]
-    msg = rm.pose_stamped(pose, T0, "map", msg_factory=geometry.PoseStamped)
+    msg = mb.pose_stamped(pose, T0, "map", msg_factory=geometry.PoseStamped)
     assert type(msg) is geometry.PoseStamped
-    assert np.max(np.abs(rm.pose_matrix(msg.pose) - pose)) < 1e-12
+    assert np.max(np.abs(pose_matrix(msg.pose) - pose)) < 1e-12
     msg.pose.orientation.w = msg.pose.orientation.x = 0.0
     msg.pose.orientation.y = msg.pose.orientation.z = 0.0
     with pytest.raises(ValueError, match=r"Pose rotation \[0.0, 0.0, 0.0, 0.0\]"):
-        rm.pose_matrix(msg.pose)
+        pose_matrix(msg.pose)
     info.k[0] = 0.0
     with pytest.raises(ValueError, match="CameraInfo.k .* is not a pinhole matrix"):
-        rm.camera_info_K(info)
+        check_camera_info(info, W, H, "cam")
     with pytest.raises(ValueError, match="Header.stamp -1 ns is negative"):
-        rm.camera_info(K, W, H, -1, "cam")
+        mb.camera_info(K, W, H, -1, "cam")
 
 
 def test_empty_bag_is_a_valid_file_with_its_topics(tmp_path: Path) -> None:

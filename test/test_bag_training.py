@@ -5,12 +5,18 @@ import pytest
 import torch
 from tiny_scene import TINY, write_scene_bag, write_tiny_scene
 
-from structpose_ros import geometry as g
-from structpose_ros.data.bag import BagTopics, BagWriter, add_frame_topics, write_frame
-from structpose_ros.data.sevenscenes import SevenScenesScene
+from structpose_ros.bag.poses import BagSourceConfig, interpolate_pose, slerp
+from structpose_ros.bag.writer import BagWriter, add_frame_topics, write_frame
+from structpose_ros.core import geometry as g
+from structpose_ros.datasets.sevenscenes import SevenScenesScene
+from structpose_ros.msgs.topics import FrameTopics
 from structpose_ros.training import config as tc
-from structpose_ros.training.bag_source import BagSourceConfig, interpolate_pose, slerp
-from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate, epoch_order
+from structpose_ros.training.dataset import (
+    GeometryDataset,
+    TrainingData,
+    collate,
+    epoch_order,
+)
 from structpose_ros.training.sources import FrameSource, SourceConfig
 
 T0 = 1_700_000_000 * 10**9
@@ -87,7 +93,7 @@ def _tf(parent, child, stamp_ns, T):
 def _image_bag(path, scene_root, image_stamps, extra):
     """Scene frames as images (no pose topic) at ``image_stamps`` plus ``extra`` topics."""
     sc = SevenScenesScene(scene_root, "train")
-    topics = BagTopics(pose=None)
+    topics = FrameTopics(pose=None)
     with BagWriter(path) as w:
         add_frame_topics(w, topics)
         for topic, kind, _ in extra:
@@ -147,7 +153,7 @@ def test_pose_topic_is_interpolated_and_gaps_are_refused(scene, tmp_path, kind):
 
 
 def test_train_and_evaluate_commands_run_on_bags(scene, tmp_path):
-    from structpose_ros.cli import main
+    from structpose_ros.tools.cli import main
 
     train_bag = write_scene_bag(scene, tmp_path / "train.mcap", "train")
     test_bag = write_scene_bag(scene, tmp_path / "test.mcap", "test")

@@ -6,7 +6,7 @@ import pickle
 import pytest
 import torch
 
-from structpose_ros.checkpoint import CheckpointError, load_checkpoint
+from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint
 
 
 def test_checkpoint_round_trip_keeps_weights_statistics_and_camera(tiny_checkpoint):
@@ -78,3 +78,11 @@ def test_checkpoint_truncated_file_is_a_clear_error(tiny_checkpoint, tmp_path):
         load_checkpoint(cut)
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_checkpoint_format_name_is_stable_across_module_moves():
+    # checkpoints written before the package was laid out in layers carry this name; the
+    # module's path may change, the format's name may not
+    from structpose_ros.model.checkpoint import FORMAT
+
+    assert FORMAT == "structpose_ros.checkpoint"

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 from ros_support import REPO, ros_env
 
-from structpose_ros.node import READY_TEXT
-from structpose_ros.node_process import NodeProcess
+from structpose_ros.node.relocalize import READY_TEXT
+from structpose_ros.testing.processes import NodeProcess
 
 COLCON = Path(sys.executable).with_name("colcon")
 PACKAGE_FILES = ("setup.py", "setup.cfg", "package.xml", "resource", "config", "structpose_ros")

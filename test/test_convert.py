@@ -15,11 +15,16 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from structpose_ros import cli
-from structpose_ros.data.bag import PairingStats, depth_to_mm, read_frames
-from structpose_ros.data.convert_cli import DEFAULT_START_SEC
-from structpose_ros.data.sevenscenes import SevenScenesScene, load_config, read_pose_file
-from structpose_ros.data.synthetic import SyntheticConfig, write_scene
+from structpose_ros.bag.reader import PairingStats, read_frames
+from structpose_ros.bag.writer import depth_to_mm
+from structpose_ros.datasets.sevenscenes import (
+    SevenScenesScene,
+    load_config,
+    read_pose_file,
+)
+from structpose_ros.datasets.synthetic import SyntheticConfig, write_scene
+from structpose_ros.tools import cli
+from structpose_ros.tools.convert import DEFAULT_START_SEC
 
 SAMPLE = Path(os.environ.get(
     "STRUCTPOSE_7SCENES_SAMPLE",

@@ -10,17 +10,30 @@ import torch
 from conftest import make_checkpoint
 from tiny_scene import TINY, plane_depth, write_tiny_scene
 
-from structpose_ros import geometry as g
 from structpose_ros.baselines.pnp import pnp_ransac_pose
-from structpose_ros.baselines.posenet import (PoseNetEstimator, kendall_loss, load_posenet,
-                                              train_posenet)
-from structpose_ros.cli import main
+from structpose_ros.baselines.posenet import (
+    PoseNetEstimator,
+    kendall_loss,
+    load_posenet,
+    train_posenet,
+)
+from structpose_ros.core import geometry as g
+from structpose_ros.core.covariance import (
+    DEFAULT_COVARIANCE_SCALE,
+    FLOOR_STD_M,
+    CovarianceScale,
+    pose_error_vectors,
+    raw_covariance,
+)
 from structpose_ros.evaluation.estimators import StructposeEstimator
-from structpose_ros.evaluation.evaluate import (covariance_summary, evaluate, select_examples,
-                                                write_outputs)
-from structpose_ros.inference import Relocalizer
-from structpose_ros.pose_covariance import (DEFAULT_COVARIANCE_SCALE, FLOOR_STD_M,
-                                            CovarianceScale, pose_error_vectors, raw_covariance)
+from structpose_ros.evaluation.evaluate import (
+    covariance_summary,
+    evaluate,
+    select_examples,
+    write_outputs,
+)
+from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.tools.cli import main
 from structpose_ros.training import config as tc
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import TrainingData, resize_rgb

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from structpose_ros import geometry as g
+from structpose_ros.core import geometry as g
 
 K = np.array([[520.0, 0.0, 331.5], [0.0, 540.0, 229.0], [0.0, 0.0, 1.0]])
 

@@ -8,14 +8,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from structpose_ros.data.image_conv import (
-    ENCODINGS,
+from structpose_ros.msgs.checks import ENCODINGS, FrameRejected
+from structpose_ros.msgs.images import (
     ImageConversionError,
+    depth_metres,
+    image_rgb,
     image_to_numpy,
     numpy_to_image,
-    to_rgb8,
 )
-from structpose_ros.data.ros_messages import Image
+from structpose_ros.msgs.types import Image
 
 H, W = 5, 7
 
@@ -103,23 +104,35 @@ def test_rclpy_image_is_filled_and_read_back() -> None:
 
 @pytest.mark.parametrize("encoding,order", [("rgb8", [0, 1, 2]), ("bgr8", [2, 1, 0]),
                                             ("rgba8", [0, 1, 2]), ("bgra8", [2, 1, 0])])
-def test_to_rgb8_reorders_colour_and_drops_alpha(encoding: str, order: list[int]) -> None:
+def test_image_rgb_reorders_colour_and_drops_alpha(encoding: str, order: list[int]) -> None:
     arr = _array(encoding, seed=5)
-    rgb = to_rgb8(numpy_to_image(arr, encoding))
+    rgb = image_rgb(numpy_to_image(arr, encoding))
     assert rgb.dtype == np.uint8 and rgb.shape == (H, W, 3) and rgb.flags.c_contiguous
     np.testing.assert_array_equal(rgb, arr[..., order])
 
 
-def test_to_rgb8_replicates_mono8_and_refuses_depth() -> None:
+def test_image_rgb_replicates_mono8_and_refuses_depth() -> None:
     grey = _array("mono8", seed=6)
-    np.testing.assert_array_equal(to_rgb8(numpy_to_image(grey, "mono8")),
+    np.testing.assert_array_equal(image_rgb(numpy_to_image(grey, "mono8")),
                                   np.stack([grey] * 3, axis=-1))
-    with pytest.raises(ImageConversionError, match="Image.encoding '16UC1' is not a colour"):
-        to_rgb8(numpy_to_image(_array("16UC1"), "16UC1"))
+    with pytest.raises(FrameRejected, match="Image.encoding '16UC1' is not supported") as err:
+        image_rgb(numpy_to_image(_array("16UC1"), "16UC1"))
+    assert err.value.reason == "encoding"
+
+
+def test_depth_metres_reads_millimetres_and_metres_with_nan_holes() -> None:
+    mm = np.array([[0, 1500], [65535, 250]], np.uint16)
+    np.testing.assert_array_equal(depth_metres(numpy_to_image(mm, "16UC1")),
+                                  np.array([[np.nan, 1.5], [65.535, 0.25]], np.float32))
+    m = np.array([[np.nan, -1.0], [0.0, 2.5]], np.float32)
+    np.testing.assert_array_equal(depth_metres(numpy_to_image(m, "32FC1")),
+                                  np.array([[np.nan, np.nan], [np.nan, 2.5]], np.float32))
+    with pytest.raises(FrameRejected, match="Image.encoding 'rgb8' is not supported"):
+        depth_metres(numpy_to_image(_array("rgb8"), "rgb8"))
 
 
 def test_unsupported_encoding_is_refused_by_name() -> None:
-    with pytest.raises(ImageConversionError, match="Image.encoding 'yuv422' is not supported"):
+    with pytest.raises(FrameRejected, match="Image.encoding 'yuv422' is not supported"):
         image_to_numpy(_msg("yuv422", bytes(H * W * 2), step=W * 2))
     with pytest.raises(ImageConversionError, match="Image.encoding 'bayer_rggb8'"):
         numpy_to_image(np.zeros((H, W), np.uint8), "bayer_rggb8")
@@ -128,28 +141,32 @@ def test_unsupported_encoding_is_refused_by_name() -> None:
 def test_short_step_is_refused_with_the_values() -> None:
     msg = SimpleNamespace(header=None, height=48, width=64, encoding="rgb8", is_bigendian=0,
                           step=100, data=bytes(100 * 48))
-    with pytest.raises(ImageConversionError) as err:
+    with pytest.raises(FrameRejected) as err:
         image_to_numpy(msg)
-    assert str(err.value) == "Image.step 100 < width 64 * 3 bytes for rgb8"
-    assert isinstance(err.value, ValueError)
+    assert str(err.value) == "Image.step 100 < width 64 x 3 bytes (rgb8)"
+    assert isinstance(err.value, ValueError) and err.value.reason == "image_size"
 
 
-def test_short_data_is_refused_with_the_values() -> None:
-    with pytest.raises(ImageConversionError,
-                       match=r"Image.data has 69 bytes < step 14 \* height 5 = 70"):
+def test_data_of_another_length_than_step_times_height_is_refused_with_the_values() -> None:
+    with pytest.raises(FrameRejected,
+                       match=r"Image.data has 69 bytes, step 14 x height 5 = 70 expected"):
         image_to_numpy(_msg("16UC1", bytes(69), step=14))
+    # longer data is refused too (the node always refused it; bag reading accepted it
+    # before the checks were merged)
+    with pytest.raises(FrameRejected, match=r"Image.data has 71 bytes"):
+        image_to_numpy(_msg("16UC1", bytes(71), step=14))
 
 
 @pytest.mark.parametrize("height,width", [(0, 7), (5, 0)])
 def test_zero_size_is_refused(height: int, width: int) -> None:
     msg = _msg("mono8", b"", step=width)
     msg.height, msg.width = height, width
-    with pytest.raises(ImageConversionError, match=f"Image.height {height} x Image.width {width}"):
+    with pytest.raises(FrameRejected, match=f"Image is {width}x{height} pixels"):
         image_to_numpy(msg)
 
 
 def test_list_data_outside_bytes_is_refused() -> None:
-    with pytest.raises(ImageConversionError, match="Image.data list holds values outside"):
+    with pytest.raises(FrameRejected, match="Image.data list holds values outside"):
         image_to_numpy(_msg("mono8", [300] * (H * W), step=W))
 
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from structpose_ros import geometry as g
-from structpose_ros.inference import InputError, Relocalizer, select_device
+from structpose_ros.core import geometry as g
 from structpose_ros.model.network import NetworkOutput, align, camera_rays
+from structpose_ros.model.relocalizer import InputError, Relocalizer, select_device
 
 # An off-centre principal point and fx != fy, at the camera's native 640x480.
 K_NATIVE = np.array([[530.0, 0.0, 301.3], [0.0, 548.0, 251.7], [0.0, 0.0, 1.0]])

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from structpose_ros import geometry as g
+from structpose_ros.core import geometry as g
 from structpose_ros.evaluation import metrics as mt
 
 

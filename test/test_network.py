@@ -4,8 +4,12 @@ import pytest
 import torch
 
 from structpose_ros.model.config import ModelConfig
-from structpose_ros.model.network import (StructPoseNet, camera_rays, depth_to_proximity,
-                                          proximity_to_depth)
+from structpose_ros.model.network import (
+    StructPoseNet,
+    camera_rays,
+    depth_to_proximity,
+    proximity_to_depth,
+)
 
 
 @pytest.mark.parametrize("width,height", [(640, 480), (320, 240), (160, 120)])

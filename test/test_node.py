@@ -10,15 +10,14 @@ import numpy as np
 import pytest
 from ros_support import REPO, ros_env, unique_namespace
 
-from structpose_ros.data.ros_messages import stamp_to_ns
-from structpose_ros.frame_input import REJECT_REASONS
-from structpose_ros.geometry import quaternion_to_rotation
-from structpose_ros.inference import Relocalizer
-from structpose_ros.node import READY_TEXT
-from structpose_ros.node_process import NodeProcess, ros_args
-from structpose_ros.pose_output import RobotFrames, robot_pose, transform_from_list
-from structpose_ros.pose_covariance import resolve_covariance_scale
-
+from structpose_ros.core.covariance import resolve_covariance_scale
+from structpose_ros.core.geometry import quaternion_to_rotation
+from structpose_ros.core.publish import decide
+from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
+from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.msgs.stamps import stamp_to_ns
+from structpose_ros.node.relocalize import READY_TEXT, REJECT_REASONS
+from structpose_ros.testing.processes import NodeProcess, ros_args
 
 IMAGE, INFO = "camera/image", "camera/camera_info"
 SCENE_TO_MAP = [1.0, -2.0, 0.5, 0.0, 0.0, np.sin(0.3), np.cos(0.3)]
@@ -31,14 +30,14 @@ def start_node(tmp_path, checkpoint, name, **params):
     params = {"model_path": str(checkpoint), "device": "cpu", "qos": "reliable",
               "min_quality": 0.0, **params}
     proc = NodeProcess.python_module(
-        "structpose_ros.node", ros_args(params, {"image": IMAGE, "camera_info": INFO}, ns),
+        "structpose_ros.node.main", ros_args(params, {"image": IMAGE, "camera_info": INFO}, ns),
         tmp_path / f"{name}.log", env, cwd=REPO)
     proc.wait_ready(READY_TEXT, 60)
     return proc, ns
 
 
 def make_client(ns, **kwargs):
-    from structpose_ros.ros_io import RelocalizeClient
+    from structpose_ros.testing.ros_client import RelocalizeClient
 
     client = RelocalizeClient(f"{ns}/relocalize", f"{ns}/{IMAGE}", f"{ns}/{INFO}",
                               client_name=f"client_{ns.strip('/')}", **kwargs)
@@ -106,7 +105,7 @@ def test_pose_equals_predict_with_input_stamp_and_map_frame(node, relocalizer):
     assert_pose_matches(pose.pose, expected.pose_cam_to_world)
     assert_pose_matches(cov.pose.pose, expected.pose_cam_to_world)  # base = camera here
     scale = resolve_covariance_scale(0.0, 0.0, relocalizer.checkpoint.extra)[0]
-    want = robot_pose(expected, RobotFrames.identity(), scale).covariance
+    want = decide(expected, RobotFrames.identity(), scale, 0.0).pose.covariance
     np.testing.assert_allclose(np.reshape(cov.pose.covariance, (6, 6)), want, rtol=1e-5,
                                atol=1e-12)
 
@@ -283,7 +282,7 @@ def test_scene_to_map_and_camera_to_base_are_applied(tmp_path, checkpoint, reloc
 def test_node_refuses_a_bad_startup_parameter_by_name(tmp_path, checkpoint):
     env = ros_env()
     proc = NodeProcess.python_module(
-        "structpose_ros.node", ros_args({"model_path": str(checkpoint), "qos": "fastest"}),
+        "structpose_ros.node.main", ros_args({"model_path": str(checkpoint), "qos": "fastest"}),
         tmp_path / "bad.log", env, cwd=REPO)
     proc.proc.wait(60)
     assert proc.stop() == 1
@@ -294,7 +293,7 @@ def test_rectify_parameter_lets_distorted_frames_through_undistorted(node, reloc
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
-    from structpose_ros.frame_input import rectify
+    from structpose_ros.core.camera import Rectifier
 
     _, client = node
     params = AsyncParameterClient(client.node, client.node_name)
@@ -316,7 +315,7 @@ def test_rectify_parameter_lets_distorted_frames_through_undistorted(node, reloc
         client.send_frame(rgb, K, stamp, "distorted_cam", D=D)
         pose = client.wait_stamp("pose", stamp, 30)
         assert pose is not None
-        expected = relocalizer.predict(rectify(rgb, K, D, "plumb_bob"), K)
+        expected = relocalizer.predict(Rectifier().rgb(rgb, K, D, "plumb_bob"), K)
         assert_pose_matches(pose.pose, expected.pose_cam_to_world)
     finally:
         set_rectify(False)

@@ -9,32 +9,30 @@ import numpy as np
 import pytest
 import yaml
 
-from structpose_ros.checkpoint import CameraModel
-from structpose_ros.data import ros_messages as rm
-from structpose_ros.data.image_conv import numpy_to_image
-from structpose_ros.debug_images import (
+from structpose_ros.core.camera import (
+    CameraError,
+    CameraModel,
+    Rectifier,
+    camera_mismatch,
+    has_distortion,
+)
+from structpose_ros.msgs import builders as mb
+from structpose_ros.msgs.checks import FrameRejected, check_camera_info, check_image
+from structpose_ros.msgs.debug_images import (
     colourise,
     depth_image,
     endpoint_error_image,
     weights_image,
 )
-from structpose_ros.frame_input import (
-    FrameRejected,
-    camera_mismatch,
-    check_camera_info,
-    check_image,
-    has_distortion,
-    image_rgb,
-    rectify,
-)
-from structpose_ros.node_config import (
+from structpose_ros.msgs.images import image_rgb, numpy_to_image
+from structpose_ros.node.config import (
     PARAMETERS,
     ConfigError,
     NodeConfig,
     check_parameter,
     parameters_yaml,
 )
-from structpose_ros.node_runtime import NewestFrameBuffer, NodeStats, ReasonThrottle
+from structpose_ros.node.runtime import NewestFrameBuffer, NodeStats, ReasonThrottle
 
 REPO = Path(__file__).resolve().parents[1]
 K_TRAIN = np.array([[131.25, 0, 79.625], [0, 131.25, 59.625], [0, 0, 1]])
@@ -121,7 +119,7 @@ def test_check_image_accepts_padded_rows_and_converts_bgr_to_rgb():
 
 
 def test_check_camera_info_refuses_nan_k_and_size_mismatch():
-    info = rm.camera_info(K_TRAIN, 160, 120, 0, "cam")
+    info = mb.camera_info(K_TRAIN, 160, 120, 0, "cam")
     K, D, model = check_camera_info(info, 160, 120, "cam")
     np.testing.assert_array_equal(K, K_TRAIN)
     assert model == "plumb_bob" and not has_distortion(D)
@@ -129,10 +127,10 @@ def test_check_camera_info_refuses_nan_k_and_size_mismatch():
     info.k[2] = float("nan")
     with pytest.raises(FrameRejected, match=r"CameraInfo.k has nan at index 2 \(frame cam\)"):
         check_camera_info(info, 160, 120, "cam")
-    info = rm.camera_info(K_TRAIN, 640, 480, 0, "cam")
+    info = mb.camera_info(K_TRAIN, 640, 480, 0, "cam")
     with pytest.raises(FrameRejected, match="CameraInfo is 640x480 but the image is 160x120"):
         check_camera_info(info, 160, 120, "cam")
-    info = rm.camera_info(K_TRAIN * np.array([[1], [1], [0]]), 160, 120, 0, "cam")
+    info = mb.camera_info(K_TRAIN * np.array([[1], [1], [0]]), 160, 120, 0, "cam")
     with pytest.raises(FrameRejected, match="not a pinhole"):
         check_camera_info(info, 160, 120, "cam")
 
@@ -159,13 +157,13 @@ def test_rectify_undoes_plumb_bob_distortion_with_the_same_k():
     uv = np.stack(np.meshgrid(np.arange(160.0), np.arange(120.0)), -1).reshape(-1, 1, 2)
     ideal = cv2.undistortPoints(uv, K, D, P=K).reshape(120, 160, 2).astype(np.float32)
     distorted = cv2.remap(grid, ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR)
-    back = rectify(distorted, K, D, "plumb_bob")
+    back = Rectifier().rgb(distorted, K, D, "plumb_bob")
     inner = (slice(5, 115), slice(5, 155))
     err_back = np.abs(back[inner].astype(int) - grid[inner]).mean()
     err_raw = np.abs(distorted[inner].astype(int) - grid[inner]).mean()
     assert err_back < 0.3 * err_raw  # what is left: interpolation at the checker edges
-    with pytest.raises(FrameRejected, match="cannot be rectified"):
-        rectify(distorted, K, D, "unknown_model")
+    with pytest.raises(CameraError, match="cannot be rectified"):
+        Rectifier().rgb(distorted, K, D, "unknown_model")
 
 
 # -- buffer, throttle, counters -----------------------------------------------------------
@@ -228,28 +226,32 @@ def test_debug_images_are_brighter_where_values_are_higher_and_clamp_error_at_1m
 @pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8", "mono8"])
 @pytest.mark.parametrize("padding", [0, 5])
 @pytest.mark.parametrize("buffer", ["bytes", "array"])
-def test_image_rgb_equals_to_rgb8_for_every_encoding_padding_and_buffer(encoding, padding,
-                                                                        buffer):
+def test_image_rgb_reorders_every_encoding_whatever_the_padding_and_buffer(encoding, padding,
+                                                                           buffer):
     import array
 
-    from structpose_ros.data.image_conv import ENCODINGS, to_rgb8
+    from structpose_ros.msgs.checks import ENCODINGS
 
     channels = ENCODINGS[encoding][1]
     rng = np.random.default_rng(1)
     shape = (9, 13, channels) if channels > 1 else (9, 13)
-    msg = numpy_to_image(rng.integers(0, 256, shape, dtype=np.uint8), encoding)
+    pixels = rng.integers(0, 256, shape, dtype=np.uint8)
+    expected = {"rgb8": lambda a: a, "bgr8": lambda a: a[..., ::-1],
+                "rgba8": lambda a: a[..., :3], "bgra8": lambda a: a[..., [2, 1, 0]],
+                "mono8": lambda a: np.repeat(a[..., None], 3, 2)}[encoding](pixels)
+    msg = numpy_to_image(pixels, encoding)
     rows = np.frombuffer(msg.data, np.uint8).reshape(9, -1)
     padded = np.concatenate([rows, np.full((9, padding), 7, np.uint8)], 1)
     msg.step = padded.shape[1]
     msg.data = padded.tobytes() if buffer == "bytes" else array.array("B", padded.tobytes())
     check_image(msg)
     rgb = image_rgb(msg)
-    np.testing.assert_array_equal(rgb, to_rgb8(msg))
+    np.testing.assert_array_equal(rgb, expected)
     assert rgb.shape == (9, 13, 3) and rgb.dtype == np.uint8 and rgb.flags.writeable
 
 
 def test_shipped_fastdds_profile_is_the_one_the_tools_use():
-    from structpose_ros.node_process import (
+    from structpose_ros.testing.processes import (
         FASTDDS_LARGE_DATA_PROFILE,
         fastdds_profile_path,
         ros_environment,

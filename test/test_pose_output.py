@@ -4,14 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from structpose_ros.geometry import (
-    make_pose,
-    quaternion_to_rotation,
-    rotation_to_quaternion,
-)
-from structpose_ros.model.kabsch import weighted_kabsch
-from structpose_ros.output_messages import check_covariance, pose_with_covariance_stamped
-from structpose_ros.pose_covariance import (
+from structpose_ros.core.covariance import (
     DEFAULT_COVARIANCE_SCALE,
     CovarianceError,
     CovarianceScale,
@@ -28,7 +21,18 @@ from structpose_ros.pose_covariance import (
     resolve_covariance_scale,
     rotation_vector,
 )
-from structpose_ros.pose_output import RobotFrames, transform_from_list, transform_to_list
+from structpose_ros.core.geometry import (
+    make_pose,
+    quaternion_to_rotation,
+    rotation_to_quaternion,
+)
+from structpose_ros.core.robot_frames import (
+    RobotFrames,
+    transform_from_list,
+    transform_to_list,
+)
+from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.msgs.builders import check_covariance, pose_with_covariance_stamped
 
 
 def rotvec(w):

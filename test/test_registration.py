@@ -12,12 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from structpose_ros.data.registration import (T_DEPTH_TO_COLOR_7SCENES,
-                                              color_pose_from_depth_pose, cross_view_distances,
-                                              register_depth)
-from structpose_ros.data.sevenscenes import SceneConfig, SevenScenesScene
-from structpose_ros.data.synthetic import make_room, render_view
-from structpose_ros.geometry import make_pose, quaternion_to_rotation, rotation_error_deg
+from structpose_ros.core.geometry import (
+    make_pose,
+    quaternion_to_rotation,
+    rotation_error_deg,
+)
+from structpose_ros.datasets.registration import (
+    T_DEPTH_TO_COLOR_7SCENES,
+    color_pose_from_depth_pose,
+    cross_view_distances,
+    register_depth,
+)
+from structpose_ros.datasets.sevenscenes import SceneConfig, SevenScenesScene
+from structpose_ros.datasets.synthetic import make_room, render_view
 
 K_COLOR = SceneConfig().K_color
 K_DEPTH = SceneConfig().K_depth

@@ -8,14 +8,18 @@ import numpy as np
 import pytest
 from ros_support import REPO, ros_env
 
-from structpose_ros.data.bag import BagWriter, add_frame_topics, iter_messages, write_frame
-from structpose_ros.data.ros_messages import pose_matrix, stamp_to_ns
-from structpose_ros.geometry import make_pose
-from structpose_ros.inference import Relocalizer
-from structpose_ros.player import bag_topics, iter_raw, schedule_s
-from structpose_ros.pose_covariance import resolve_covariance_scale
-from structpose_ros.pose_output import RobotFrames, robot_pose
+from structpose_ros.bag.reader import bag_topics, iter_messages, iter_raw
+from structpose_ros.bag.writer import BagWriter, add_frame_topics, write_frame
+from structpose_ros.core.covariance import resolve_covariance_scale
+from structpose_ros.core.geometry import make_pose
+from structpose_ros.core.publish import decide
+from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.msgs.poses import pose_matrix
+from structpose_ros.msgs.stamps import stamp_to_ns
+from structpose_ros.tools.play import schedule_s
 
+STRUCTPOSE = [sys.executable, "-m", "structpose_ros.tools.cli"]
 T0 = 1_700_000_000_000_000_000
 PERIOD = 33_333_333  # 30 Hz
 
@@ -51,7 +55,7 @@ def bag(tmp_path_factory, checkpoint):
 def test_replay_writes_the_poses_predict_gives_plus_debug_images_and_ground_truth(
         tmp_path, checkpoint, bag):
     out = tmp_path / "out.mcap"
-    res = subprocess.run([sys.executable, "-m", "structpose_ros.cli", "replay", str(checkpoint),
+    res = subprocess.run([*STRUCTPOSE, "replay", str(checkpoint),
                           str(bag), str(out), "--min-quality", "0"], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
@@ -71,7 +75,7 @@ def test_replay_writes_the_poses_predict_gives_plus_debug_images_and_ground_trut
         pred = rel.predict(textured(i), rel.camera.K)
         np.testing.assert_allclose(pose_matrix(pose_msg.pose), pred.pose_cam_to_world,
                                    atol=1e-6)
-        want = robot_pose(pred, RobotFrames.identity(), scale).covariance
+        want = decide(pred, RobotFrames.identity(), scale, 0.0).pose.covariance
         np.testing.assert_allclose(np.reshape(cov_msg.pose.covariance, (6, 6)), want,
                                    rtol=1e-5, atol=1e-12)
     gt = pose_matrix(by_topic["/ground_truth/pose"][3].pose)
@@ -82,7 +86,7 @@ def test_replay_writes_the_poses_predict_gives_plus_debug_images_and_ground_trut
 
 def test_replay_with_high_min_quality_publishes_no_pose(tmp_path, checkpoint, bag):
     out = tmp_path / "none.mcap"
-    res = subprocess.run([sys.executable, "-m", "structpose_ros.cli", "replay", str(checkpoint),
+    res = subprocess.run([*STRUCTPOSE, "replay", str(checkpoint),
                           str(bag), str(out), "--min-quality", "0.5", "--no-debug"], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
@@ -116,13 +120,13 @@ def test_play_publishes_the_recorded_bytes_with_recorded_timing_and_clock_and_re
     node.create_subscription(CameraInfo, "/camera/color/camera_info",
                              lambda b: got["info"].append(b), qos, raw=True)
     node.create_subscription(Clock, "/clock", lambda m: got["clock"].append(m), qos)
-    from structpose_ros.recorder import Recorder, parse_topics
+    from structpose_ros.tools.record import Recorder, parse_topics
 
     recorder = Recorder(node, tmp_path / "rec.mcap", parse_topics(
         ["/ground_truth/pose:geometry_msgs/msg/PoseStamped", "/camera/color/image_raw"]))
     recorder.topics["/camera/color/image_raw"] = "sensor_msgs/msg/Image"
     recorder.start(1)
-    proc = subprocess.Popen([sys.executable, "-m", "structpose_ros.cli", "play", str(bag),
+    proc = subprocess.Popen([sys.executable, "-m", "structpose_ros.tools.cli", "play", str(bag),
                              "--rate", "0.5", "--clock", "--wait-for",
                              "/camera/color/image_raw", "/clock", "--quiet"],
                             cwd=REPO, env=env, stdout=subprocess.PIPE,
@@ -161,13 +165,13 @@ def test_node_in_the_loop_poses_equal_offline_replay_of_the_same_bag(bag, checkp
     """The demo's steps 5 and 6 on a small bag: play -> node over DDS -> record vs replay."""
     import argparse
 
-    from structpose_ros.demo import _compare, _record_node_run
+    from structpose_ros.tools.demo import _compare, _record_node_run
 
     env = ros_env()
     args = argparse.Namespace(min_quality=0.0, rate=0.25)
     played, log = _record_node_run(args, checkpoint, bag, tmp_path, env)
     assert played == 6
-    res = subprocess.run([sys.executable, "-m", "structpose_ros.cli", "replay", str(checkpoint),
+    res = subprocess.run([*STRUCTPOSE, "replay", str(checkpoint),
                           str(bag), str(tmp_path / "replay.mcap"), "--min-quality", "0"],
                          cwd=REPO, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
@@ -192,7 +196,7 @@ def test_play_loop_repeats_the_bag_until_interrupted(bag):
     node.create_subscription(Image, "/camera/color/image_raw", lambda b: got.append(b),
                              QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE),
                              raw=True)
-    proc = subprocess.Popen([sys.executable, "-m", "structpose_ros.cli", "play", str(bag),
+    proc = subprocess.Popen([sys.executable, "-m", "structpose_ros.tools.cli", "play", str(bag),
                              "--rate", "4", "--loop", "--quiet", "--topics",
                              "/camera/color/image_raw", "--wait-for",
                              "/camera/color/image_raw"], cwd=REPO, env=env,

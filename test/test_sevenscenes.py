@@ -10,11 +10,18 @@ import numpy as np
 import pytest
 import yaml
 
-from structpose_ros.data.registration import T_DEPTH_TO_COLOR_7SCENES
-from structpose_ros.data.sevenscenes import (DatasetError, SceneConfig, SevenScenesScene,
-                                             load_config, read_depth, read_pose_file,
-                                             read_split_file, write_pose_file)
-from structpose_ros.geometry import invert_pose
+from structpose_ros.core.geometry import invert_pose
+from structpose_ros.datasets.registration import T_DEPTH_TO_COLOR_7SCENES
+from structpose_ros.datasets.sevenscenes import (
+    DatasetError,
+    SceneConfig,
+    SevenScenesScene,
+    load_config,
+    read_depth,
+    read_pose_file,
+    read_split_file,
+    write_pose_file,
+)
 
 
 def _copy_scene(src: Path, dst: Path, frames: dict[str, list[int]]) -> Path:

@@ -11,11 +11,17 @@ import numpy as np
 import pytest
 import yaml
 
-from structpose_ros import cli
-from structpose_ros.data.sevenscenes import SevenScenesScene, read_pose_file
-from structpose_ros.data.synthetic import (SyntheticConfig, make_room, plan_scene, render_view,
-                                           train_test_gap, write_scene)
-from structpose_ros.geometry import make_pose, quaternion_to_rotation
+from structpose_ros.core.geometry import make_pose, quaternion_to_rotation
+from structpose_ros.datasets.sevenscenes import SevenScenesScene, read_pose_file
+from structpose_ros.datasets.synthetic import (
+    SyntheticConfig,
+    make_room,
+    plan_scene,
+    render_view,
+    train_test_gap,
+    write_scene,
+)
+from structpose_ros.tools import cli
 
 TINY = SyntheticConfig(seed=4, train_frames=3, test_frames=2, train_sequences=2,
                        test_sequences=1)

@@ -18,18 +18,18 @@ import numpy as np
 import pytest
 from ros_support import REPO, ros_env, unique_namespace
 
-from structpose_ros.data.bag import read_frames
-from structpose_ros.inference import Relocalizer
-from structpose_ros.node import READY_TEXT
-from structpose_ros.node_config import DEFAULT_MIN_QUALITY
-from structpose_ros.node_process import NodeProcess, ros_args
-from structpose_ros.pose_covariance import covariance_coverage
+from structpose_ros.bag.reader import read_frames
+from structpose_ros.core.covariance import covariance_coverage
+from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.node.config import DEFAULT_MIN_QUALITY
+from structpose_ros.node.relocalize import READY_TEXT
+from structpose_ros.testing.processes import NodeProcess, ros_args
 
 pytestmark = pytest.mark.slow
 
 
 def _structpose(*args):
-    res = subprocess.run([sys.executable, "-m", "structpose_ros.cli", *args], cwd=REPO,
+    res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", *args], cwd=REPO,
                          capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
 
@@ -45,7 +45,7 @@ def trained(tmp_path_factory):
                     "--test-frames", "60", "--train-sequences", "2", "--test-sequences", "2")
         _structpose("convert", str(root / "room"), str(root / "bags"), "--split", "test",
                     "--no-progress")
-        from structpose_ros.demo import STAGE1_BUDGET_S, STAGE2_BUDGET_S
+        from structpose_ros.tools.demo import STAGE1_BUDGET_S, STAGE2_BUDGET_S
 
         _structpose("train", str(root / "room"), str(root / "train"), "--profile", "demo",
                     "--split", "train", "--no-progress", "--stage1-time-budget-s",
@@ -57,7 +57,7 @@ def trained(tmp_path_factory):
 def test_covariance_95_ellipsoid_holds_80_to_99_percent_of_the_test_frames(trained):
     # Two-fold cross-validation over the two held-out sequences: fit k on one, count on the
     # other, pool the counts. Frames the model never saw in training are what matters.
-    from structpose_ros.calibrate import collect, fit
+    from structpose_ros.evaluation.calibration import collect, fit
 
     rel = Relocalizer(trained["model"], "cpu")
     seqs = [collect(rel, [trained[k]], DEFAULT_MIN_QUALITY, progress=False)
@@ -83,7 +83,7 @@ def test_covariance_95_ellipsoid_holds_80_to_99_percent_of_the_test_frames(train
 
 
 def _render_other_scene(K, size):
-    from structpose_ros.data.synthetic import camera_path, make_room, render_view
+    from structpose_ros.datasets.synthetic import camera_path, make_room, render_view
 
     room = make_room(9999)
     pose = camera_path(room, np.random.default_rng(1), 5)[2]
@@ -92,8 +92,8 @@ def _render_other_scene(K, size):
 
 
 def test_wrong_images_score_below_min_quality_and_publish_no_pose(trained, tmp_path):
-    from structpose_ros.data.ros_messages import stamp_to_ns
-    from structpose_ros.ros_io import RelocalizeClient
+    from structpose_ros.msgs.stamps import stamp_to_ns
+    from structpose_ros.testing.ros_client import RelocalizeClient
 
     frames = list(read_frames(trained["test_bag"]))
     K, size = frames[0].K, (frames[0].width, frames[0].height)
@@ -111,7 +111,7 @@ def test_wrong_images_score_below_min_quality_and_publish_no_pose(trained, tmp_p
     env = ros_env()
     ns = unique_namespace("trained")
     proc = NodeProcess.python_module(
-        "structpose_ros.node",
+        "structpose_ros.node.main",
         ros_args({"model_path": str(trained["model"]), "device": "cpu", "qos": "reliable"},
                  {"image": "image", "camera_info": "camera_info"}, ns),
         tmp_path / "node.log", env, cwd=REPO)

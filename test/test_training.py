@@ -8,17 +8,18 @@ import torch
 import yaml
 from tiny_scene import TINY, plane_depth, write_tiny_scene
 
-from structpose_ros import geometry as g
-from structpose_ros.checkpoint import load_checkpoint
+from structpose_ros.core import geometry as g
+from structpose_ros.model.checkpoint import load_checkpoint
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.model.network import camera_rays
+from structpose_ros.tools.options import config_from_args
+from structpose_ros.tools.train import add_arguments
 from structpose_ros.training import config as tc
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate
 from structpose_ros.training.losses import geometry_loss, pose_loss
 from structpose_ros.training.sources import FrameSource, SourceConfig
 from structpose_ros.training.trainer import Trainer
-from structpose_ros.training.train_cli import add_arguments
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -200,12 +201,12 @@ def test_flags_override_the_yaml_file_which_overrides_the_profile(tmp_path):
     add_arguments(parser)
     args = parser.parse_args(["s", "o", "--config", str(path), "--batch-size", "6",
                               "--mask-loss", "--shift-max-px", "8"])
-    cfg = tc.config_from_args(args)
+    cfg = config_from_args(args)
     assert (cfg.input_width, cfg.stage1_epochs, cfg.batch_size) == (160, 3, 6)
     assert cfg.mask_loss and cfg.shift_max_px == 8
-    assert tc.config_from_args(parser.parse_args(["s", "o"])) == tc.TrainConfig()
+    assert config_from_args(parser.parse_args(["s", "o"])) == tc.TrainConfig()
     with pytest.raises(tc.ConfigError, match="multiple of 8"):
-        tc.config_from_args(parser.parse_args(["s", "o", "--shift-max-px", "12"]))
+        config_from_args(parser.parse_args(["s", "o", "--shift-max-px", "12"]))
 
 
 # ------------------------------------------------------------------------------ training

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from structpose_ros.data.bag import BagWriter, add_frame_topics, write_frame
-from structpose_ros.data.sevenscenes import SevenScenesScene
-from structpose_ros.data.synthetic import SyntheticConfig, write_scene
+from structpose_ros.bag.writer import BagWriter, add_frame_topics, write_frame
+from structpose_ros.datasets.sevenscenes import SevenScenesScene
+from structpose_ros.datasets.synthetic import SyntheticConfig, write_scene
 
 #: Small training config overrides: 64x48 input (8x6 grid), 2 images per step.
 TINY = {"input_width": 64, "input_height": 48, "batch_size": 2}

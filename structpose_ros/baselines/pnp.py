@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from structpose_ros.geometry import cell_centres, make_pose
+from structpose_ros.core.geometry import cell_centres, make_pose
 
 #: Default inlier threshold, in pixels of a 640-pixel-wide image (DSAC's 10 px); scaled to the
 #: actual input width.

@@ -28,14 +28,28 @@ from torch import nn
 from torchvision.models import resnet34
 from tqdm import tqdm
 
-from structpose_ros.checkpoint import CameraModel, CheckpointError, atomic_save
+from structpose_ros.core.camera import CameraModel
+from structpose_ros.core.geometry import (
+    make_pose,
+    quaternion_to_rotation,
+    rotation_to_quaternion,
+)
 from structpose_ros.evaluation.estimators import Estimate
-from structpose_ros.geometry import make_pose, quaternion_to_rotation, rotation_to_quaternion
-from structpose_ros.inference import check_intrinsics, select_device
-from structpose_ros.model.network import IMAGENET_MEAN, IMAGENET_STD, load_backbone_weights
+from structpose_ros.model.checkpoint import CheckpointError, atomic_save
+from structpose_ros.model.network import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    load_backbone_weights,
+)
+from structpose_ros.model.relocalizer import check_intrinsics, select_device
 from structpose_ros.training.config import TrainConfig
-from structpose_ros.training.dataset import (GeometryDataset, TrainingData, collate, epoch_order,
-                                             resize_rgb)
+from structpose_ros.training.dataset import (
+    GeometryDataset,
+    TrainingData,
+    collate,
+    epoch_order,
+    resize_rgb,
+)
 from structpose_ros.training.trainer import lr_factor
 
 FORMAT = "structpose_ros.posenet"
@@ -44,6 +58,10 @@ FORMAT_VERSION = 1
 
 class PoseNetRegressor(nn.Module):
     """ResNet-34, global pool, FC to position (metres, centred) and quaternion (x, y, z, w)."""
+
+    pixel_mean: torch.Tensor
+    pixel_std: torch.Tensor
+    position_mean: torch.Tensor
 
     def __init__(self) -> None:
         super().__init__()

@@ -1,6 +1,6 @@
 """``structpose bench accuracy``: structpose against its baselines and ablations, one table.
 
-1. Renders a synthetic scene with a fixed seed (:mod:`structpose_ros.data.synthetic`): four
+1. Renders a synthetic scene with a fixed seed (:mod:`structpose_ros.datasets.synthetic`): four
    training sequences and one test sequence, each its own hand-held path through the room,
    and prints how far the test frames lie from the nearest training frame (median position
    and rotation gap; the benchmark refuses to run below 5 cm / 3 deg).
@@ -24,18 +24,23 @@ mean nothing.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-FULL = {"train_frames": 100, "train_sequences": 4, "test_frames": 100, "test_sequences": 1,
-        "image_size": (640, 480), "budget_min": 36.0}
-QUICK = {"train_frames": 24, "train_sequences": 2, "test_frames": 12, "test_sequences": 1,
-         "image_size": (320, 240), "budget_min": 0.75}
+if TYPE_CHECKING:
+    import numpy as np
+
+    from structpose_ros.evaluation.estimators import Estimator
+    from structpose_ros.training.trainer import TrainResult
+
+FULL: dict[str, Any] = {"train_frames": 100, "train_sequences": 4, "test_frames": 100,
+                        "test_sequences": 1, "image_size": (640, 480), "budget_min": 36.0}
+QUICK: dict[str, Any] = {"train_frames": 24, "train_sequences": 2, "test_frames": 12,
+                         "test_sequences": 1, "image_size": (320, 240), "budget_min": 0.75}
 #: Smallest median train-test gap (metres, degrees) the benchmark accepts.
 MIN_GAP = (0.05, 3.0)
 #: Share of the structpose budget given to the geometry stage (the rest: pose stage).
@@ -44,19 +49,17 @@ GEOMETRY_SHARE = 0.75
 BUDGET_EPOCHS = 10_000
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``structpose bench accuracy``."""
-    parser.add_argument("--quick", action="store_true",
-                        help="smoke run: tiny scene, 45 s per method (< 5 minutes)")
-    parser.add_argument("--out", type=Path, default=Path("runs/bench-accuracy"),
-                        help="working folder (scene, runs, evaluations; default %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="scene and training seed")
-    parser.add_argument("--budget-min", type=float, default=None,
-                        help="training wall clock per method in minutes (default 36, quick 0.75)")
-    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
-    parser.add_argument("--backbone-weights", default="",
-                        help="local torchvision ResNet-34 state dict for both methods' trunks")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+@dataclass(frozen=True)
+class AccuracyOptions:
+    """How to run the benchmark (``structpose bench accuracy`` flags)."""
+
+    quick: bool = False
+    out: Path = Path("runs/bench-accuracy")
+    seed: int = 0
+    budget_min: float | None = None  # training wall clock per method; None: 36 (quick 0.75)
+    device: str = "cpu"
+    backbone_weights: str = ""
+    progress: bool = True
 
 
 @dataclass
@@ -64,16 +67,21 @@ class Row:
     """One line of the table."""
 
     method: str
-    summary: dict
+    summary: dict[str, Any]
     train_s: float | None = None
     epochs: str = ""
 
 
-def _scene(out: Path, seed: int, spec: dict, progress: bool):
+def _scene(out: Path, seed: int, spec: dict[str, Any], progress: bool
+           ) -> tuple[Path, tuple[float, float], int, int]:
     import numpy as np
 
-    from structpose_ros.data.synthetic import (SyntheticConfig, plan_scene, train_test_gap,
-                                               write_scene)
+    from structpose_ros.datasets.synthetic import (
+        SyntheticConfig,
+        plan_scene,
+        train_test_gap,
+        write_scene,
+    )
 
     w, h = spec["image_size"]
     f = 525.0 * w / 640.0
@@ -117,38 +125,23 @@ def _table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the benchmark and print its table."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    import torch
+@dataclass
+class _Trained:
+    """The two trained models and their training times (seconds)."""
 
-    from structpose_ros.baselines.posenet import PoseNetEstimator, train_posenet
-    from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
-    from structpose_ros.evaluation.evaluate import (evaluate, format_covariance,
-                                                    format_summary, jsonable, write_outputs)
-    from structpose_ros.evaluation.plots import cumulative_error_plot
-    from structpose_ros.inference import select_device
+    result: TrainResult
+    posenet_path: Path
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _train(args: AccuracyOptions, scene: Path, budget_s: float, device: Any) -> _Trained:
+    """Phase 2: structpose (both stages) and PoseNet on the same frames and wall clock."""
+    from structpose_ros.baselines.posenet import train_posenet
     from structpose_ros.training.config import profile
     from structpose_ros.training.dataset import TrainingData
     from structpose_ros.training.sources import FrameSource, SourceConfig
     from structpose_ros.training.trainer import Trainer
 
-    t_start = time.perf_counter()
-    spec = QUICK if args.quick else FULL
-    budget_s = 60.0 * (args.budget_min if args.budget_min is not None else spec["budget_min"])
-    progress = not args.no_progress
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    device = select_device(args.device, log=print)
-    print(f"structpose bench accuracy{' --quick' if args.quick else ''}: {out}, "
-          f"{budget_s / 60:.1f} min training per method, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
-    scene, gap, n_train, n_test = _scene(out, args.seed, spec, progress)
-    print(f"scene {scene}: {n_train} training / {n_test} test frames; test frames lie a median "
-          f"{gap[0]:.3f} m / {gap[1]:.1f} deg from the nearest training frame")
-    if gap[0] < MIN_GAP[0] or gap[1] < MIN_GAP[1]:
-        print(f"benchmark invalid: the gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
-        return 1
     # The budget, not the profile's epoch counts, ends each stage (and drives its cosine
     # schedule), so structpose trains exactly as long as PoseNet does.
     config = profile("cpu").replace(
@@ -157,47 +150,62 @@ def run(args: argparse.Namespace) -> int:
         stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
         stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
     data = TrainingData(FrameSource(scene, SourceConfig(split="train")), config.input_size,
-                        progress=progress)
-    run_dir = out / "structpose"
+                        progress=args.progress)
+    run_dir = args.out / "structpose"
     shutil.rmtree(run_dir, ignore_errors=True)
     t0 = time.perf_counter()
-    result = Trainer(config, data, run_dir, device, progress=progress,
+    result = Trainer(config, data, run_dir, device, progress=args.progress,
                      provenance={"source": str(scene), "bench": "accuracy"}).run()
     structpose_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    posenet_path = train_posenet(config, data, out / "posenet" / "posenet.pt", device,
-                                 time_budget_s=budget_s, progress=progress)
-    posenet_s = time.perf_counter() - t0
-    dev = str(device)
-    test = SourceConfig(split="test")
-    estimators = [
-        ("structpose", StructposeEstimator(result.model_path, dev), False, "structpose"),
-        ("structpose, uniform weights", StructposeEstimator(result.model_path, dev, True),
-         True, "uniform"),
+    posenet_path = train_posenet(config, data, args.out / "posenet" / "posenet.pt", device,
+                                 time_budget_s=budget_s, progress=args.progress)
+    return _Trained(result, posenet_path, {"structpose": structpose_s,
+                                           "posenet": time.perf_counter() - t0})
+
+
+def _evaluate_all(args: AccuracyOptions, scene: Path, trained: _Trained, dev: str
+                  ) -> tuple[list[Row], dict[str, dict[str, Any]]]:
+    """Phase 3: every method on the test frames, structpose on training frames; the plot."""
+    from structpose_ros.baselines.posenet import PoseNetEstimator
+    from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
+    from structpose_ros.evaluation.evaluate import evaluate, write_outputs
+    from structpose_ros.evaluation.plots import cumulative_error_plot
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    model, result = trained.result.model_path, trained.result
+    estimators: list[tuple[str, Estimator, bool, str]] = [
+        ("structpose", StructposeEstimator(model, dev), False, "structpose"),
+        ("structpose, uniform weights", StructposeEstimator(model, dev, True), True, "uniform"),
         ("structpose, geometry stage only", StructposeEstimator(result.geometry_path, dev),
          False, "geometry-only"),
-        ("PnP-RANSAC on structpose coords", PnPEstimator(result.model_path, dev), False, "pnp"),
-        ("PoseNet (Kendall)", PoseNetEstimator(posenet_path, dev), False, "posenet"),
+        ("PnP-RANSAC on structpose coords", PnPEstimator(model, dev), False, "pnp"),
+        ("PoseNet (Kendall)", PoseNetEstimator(trained.posenet_path, dev), False, "posenet"),
     ]
     rows: list[Row] = []
-    curves = {}
-    summaries = {}
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    summaries: dict[str, dict[str, Any]] = {}
+    test = SourceConfig(split="test")
     for label, est, uniform, key in estimators:
         est.name = label
-        res = evaluate(est, FrameSource(scene, test), progress=progress, uniform_weights=uniform)
-        write_outputs(res, out / "eval" / key)
-        train_s = structpose_s if key == "structpose" else (posenet_s if key == "posenet"
-                                                             else None)
-        rows.append(Row(label, res.summary, train_s))
+        res = evaluate(est, FrameSource(scene, test), progress=args.progress,
+                       uniform_weights=uniform)
+        write_outputs(res, args.out / "eval" / key)
+        rows.append(Row(label, res.summary, trained.seconds.get(key)))
         curves[label] = (res.position_errors, res.rotation_errors)
         summaries[key] = res.summary
-    train_eval = evaluate(StructposeEstimator(result.model_path, dev, name="structpose on "
-                                              "training frames (1/8)"),
+    train_eval = evaluate(StructposeEstimator(model, dev, name="structpose on training "
+                                              "frames (1/8)"),
                           FrameSource(scene, SourceConfig(split="train", frame_step=8)),
-                          progress=progress)
+                          progress=args.progress)
     rows.append(Row(train_eval.name, train_eval.summary))
     summaries["structpose-train-frames"] = train_eval.summary
-    cumulative_error_plot(curves, out / "cumulative_errors.png", title="bench accuracy")
+    cumulative_error_plot(curves, args.out / "cumulative_errors.png", title="bench accuracy")
+    return rows, summaries
+
+
+def _claims(summaries: dict[str, dict[str, Any]]) -> dict[str, bool]:
+    """The benchmark's claims, PASS (True) or FAIL."""
     sp, pn, un = summaries["structpose"], summaries["posenet"], summaries["uniform"]
     checks = {
         "structpose median position <= 1/2 PoseNet's":
@@ -209,12 +217,6 @@ def run(args: argparse.Namespace) -> int:
         "learned weights beat uniform (median rotation)":
             sp["median_rotation_deg"] < un["median_rotation_deg"],
     }
-    table = _table(rows)
-    lines = [f"scene: seed {args.seed}, {n_train} train / {n_test} test frames, gap "
-             f"{gap[0]:.3f} m / {gap[1]:.1f} deg (median test-to-nearest-train)",
-             f"training: cpu profile, {budget_s / 60:.1f} min each; structpose "
-             f"{result.epochs} epochs per stage, device {dev}",
-             "", table, ""]
     cov = sp.get("covariance")
     if cov and "position" in cov:
         # The calibrated covariance a deployment publishes after 'structpose calibrate' on
@@ -223,7 +225,45 @@ def run(args: argparse.Namespace) -> int:
         share = cov["position"]["held_out_coverage_95"]
         checks["calibrated covariance: 80-99% of position errors inside its 95% ellipsoid"] = (
             0.80 <= share <= 0.99)
+    return checks
+
+
+def run(args: AccuracyOptions) -> int:
+    """Run the benchmark and print its table."""
+    import torch
+
+    from structpose_ros.evaluation.evaluate import (
+        format_covariance,
+        format_summary,
+        jsonable,
+    )
+    from structpose_ros.model.relocalizer import select_device
+
+    t_start = time.perf_counter()
+    spec = QUICK if args.quick else FULL
+    budget_s = 60.0 * (args.budget_min if args.budget_min is not None else spec["budget_min"])
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    device = select_device(args.device, log=print)
+    print(f"structpose bench accuracy{' --quick' if args.quick else ''}: {out}, "
+          f"{budget_s / 60:.1f} min training per method, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads")
+    scene, gap, n_train, n_test = _scene(out, args.seed, spec, args.progress)
+    print(f"scene {scene}: {n_train} training / {n_test} test frames; test frames lie a median "
+          f"{gap[0]:.3f} m / {gap[1]:.1f} deg from the nearest training frame")
+    if gap[0] < MIN_GAP[0] or gap[1] < MIN_GAP[1]:
+        print(f"benchmark invalid: the gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
+        return 1
+    trained = _train(args, scene, budget_s, device)
+    rows, summaries = _evaluate_all(args, scene, trained, str(device))
+    checks = _claims(summaries)
+    lines = [f"scene: seed {args.seed}, {n_train} train / {n_test} test frames, gap "
+             f"{gap[0]:.3f} m / {gap[1]:.1f} deg (median test-to-nearest-train)",
+             f"training: cpu profile, {budget_s / 60:.1f} min each; structpose "
+             f"{trained.result.epochs} epochs per stage, device {device}",
+             "", _table(rows), ""]
     lines += [f"  [{'PASS' if ok else 'FAIL'}] {name}" for name, ok in checks.items()]
+    cov = summaries["structpose"].get("covariance")
     if cov:
         lines += ["", "covariance calibration (structpose, test frames):"]
         lines += format_covariance(cov)
@@ -235,11 +275,10 @@ def run(args: argparse.Namespace) -> int:
     (out / "table.txt").write_text(text + "\n")
     (out / "results.json").write_text(json.dumps(jsonable(
         {"gap": {"position_m": gap[0], "rotation_deg": gap[1]}, "budget_s": budget_s,
-         "checks": checks, "summaries": summaries,
-         "train_seconds": {"structpose": structpose_s, "posenet": posenet_s}}),
+         "checks": checks, "summaries": summaries, "train_seconds": trained.seconds}),
         indent=2) + "\n")
     print()
-    print(format_summary(sp))
+    print(format_summary(summaries["structpose"]))
     print()
     print(text)
     return 0

@@ -8,31 +8,42 @@ size, so the ratio is meaningful on a shared, noisy machine.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
+
+    from structpose_ros.model.network import StructPoseNet
 
 STAGES = ("encoder", "decoder", "heads", "weighting", "kabsch", "total")
 SIZES = ((640, 480), (320, 240), (160, 120))
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``structpose bench latency``."""
-    parser.add_argument("--repeats", type=int, default=10, help="timed runs per size and path")
-    parser.add_argument("--warmup", type=int, default=2, help="untimed runs first")
-    parser.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES),
-                        help="comma-separated WIDTHxHEIGHT list (default: %(default)s)")
-    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    parser.add_argument("--threads", type=int, default=0,
-                        help="torch threads (default: all cores)")
+@dataclass(frozen=True)
+class LatencyOptions:
+    """What to time: ``repeats`` timed runs after ``warmup`` per size (width, height) and path."""
+
+    repeats: int = 10
+    warmup: int = 2
+    sizes: tuple[tuple[int, int], ...] = SIZES
+    device: str = "cpu"
+    threads: int = 0  # torch threads; 0: all cores
 
 
-def _time_stages(net, image, K, repeats: int, warmup: int) -> dict[str, float]:
+def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repeats: int,
+                 warmup: int) -> dict[str, float]:
     import torch
 
-    from structpose_ros.model.network import (NetworkOutput, align, camera_rays,
-                                              proximity_to_depth)
+    from structpose_ros.model.network import (
+        NetworkOutput,
+        align,
+        camera_rays,
+        proximity_to_depth,
+    )
 
     sync = torch.cuda.synchronize if image.is_cuda else (lambda: None)
     samples: dict[str, list[float]] = {s: [] for s in STAGES}
@@ -65,19 +76,17 @@ def _time_stages(net, image, K, repeats: int, warmup: int) -> dict[str, float]:
     return {s: statistics.median(v) * 1e3 for s, v in samples.items()}
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: LatencyOptions) -> int:
     """Print the latency table."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
-    from structpose_ros.inference import select_device
     from structpose_ros.model.config import ModelConfig
     from structpose_ros.model.network import StructPoseNet
+    from structpose_ros.model.relocalizer import select_device
 
     if args.threads:
         torch.set_num_threads(args.threads)
     device = select_device(args.device, log=print)
-    sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",")]
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, {args.repeats} runs, "
@@ -85,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     header = f"{'size':>9} {'path':<13}" + "".join(f"{s:>10}" for s in STAGES)
     print(header)
     print("-" * len(header))
-    for w, h in sizes:
+    for w, h in args.sizes:
         net = StructPoseNet(ModelConfig(input_width=w, input_height=h)).eval().to(device)
         image = torch.rand(1, 3, h, w, device=device)
         f = 525.0 * w / 640

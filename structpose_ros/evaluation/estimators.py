@@ -3,8 +3,8 @@
 An estimator is called with an RGB image and its K (any size) and returns an
 :class:`Estimate`: camera-to-world pose, success, a quality figure (higher = more
 trustworthy, NaN when the method has none) and, where the method has them, its 1/8 maps
-for the example figures and per-stage diagnostics, and the uncalibrated covariance blocks
-of :mod:`structpose_ros.pose_covariance` (structpose with its learned weights only).
+for the example figures and per-stage diagnostics, and (structpose with its learned weights
+only) the prediction itself, from which the evaluation takes the publish decision.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from typing import Protocol
 import numpy as np
 
 from structpose_ros.baselines.pnp import PnPConfig, pnp_ransac_pose
-from structpose_ros.checkpoint import Checkpoint
-from structpose_ros.inference import Relocalizer
-from structpose_ros.pose_covariance import (CovarianceError, CovarianceScale, RawCovariance,
-                                            raw_covariance, resolve_covariance_scale)
+from structpose_ros.core.covariance import CovarianceScale, resolve_covariance_scale
+from structpose_ros.core.publish import PosePrediction
+from structpose_ros.model.checkpoint import Checkpoint
+from structpose_ros.model.relocalizer import Relocalizer
 
 
 @dataclass
@@ -28,6 +28,7 @@ class Estimate:
 
     ``maps`` (1/8 grid, when available): ``depth_m`` (h, w), ``scene_coords`` (h, w, 3),
     ``cam_coords`` (h, w, 3), ``weights`` (h, w), ``endpoint_error_m`` (h, w).
+    ``prediction``: what the node would decide on (structpose with learned weights only).
     """
 
     pose_cam_to_world: np.ndarray
@@ -35,7 +36,7 @@ class Estimate:
     quality: float
     K_input: np.ndarray | None = None
     maps: dict[str, np.ndarray] = field(default_factory=dict)
-    cov_raw: RawCovariance | None = None
+    prediction: PosePrediction | None = None
 
 
 class Estimator(Protocol):
@@ -48,7 +49,7 @@ class Estimator(Protocol):
         ...
 
 
-def _maps(pred) -> dict[str, np.ndarray]:
+def _maps(pred: PosePrediction) -> dict[str, np.ndarray]:
     return {"depth_m": pred.depth_m, "scene_coords": pred.scene_coords,
             "cam_coords": pred.cam_coords, "weights": pred.weights,
             "endpoint_error_m": pred.endpoint_error_m}
@@ -74,15 +75,8 @@ class StructposeEstimator:
     def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
         """Predict one frame."""
         pred = self.reloc.predict(rgb, K, uniform_weights=self.uniform_weights)
-        cov = None
-        if pred.ok and not self.uniform_weights:
-            try:
-                cov = raw_covariance(pred.cam_coords, pred.scene_coords, pred.weights,
-                                     pred.pose_cam_to_world)
-            except CovarianceError:
-                cov = None
         return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
-                        _maps(pred), cov)
+                        _maps(pred), None if self.uniform_weights else pred)
 
 
 class PnPEstimator:

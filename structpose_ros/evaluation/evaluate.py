@@ -43,16 +43,33 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from structpose_ros.core.covariance import (
+    FLOOR_STD_M,
+    FLOOR_STD_RAD,
+    CovarianceScale,
+    calibrate,
+    covariance_coverage,
+    mahalanobis_sq,
+    pose_error_vectors,
+    published_block,
+)
+from structpose_ros.core.geometry import (
+    output_intrinsics,
+    pose_errors,
+    resize_intrinsics,
+    rotation_to_quaternion,
+    unproject,
+)
+from structpose_ros.core.publish import DEFAULT_MIN_QUALITY, decide
+from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation import metrics as mt
-from structpose_ros.evaluation.estimators import Estimator
-from structpose_ros.evaluation.plots import ExampleFrame, cumulative_error_plot, example_grid
-from structpose_ros.geometry import (output_intrinsics, pose_errors, resize_intrinsics,
-                                     rotation_to_quaternion, unproject)
+from structpose_ros.evaluation.estimators import Estimate, Estimator
+from structpose_ros.evaluation.plots import (
+    ExampleFrame,
+    cumulative_error_plot,
+    example_grid,
+)
 from structpose_ros.model.kabsch import weighted_kabsch
-from structpose_ros.node_config import DEFAULT_MIN_QUALITY
-from structpose_ros.pose_covariance import (FLOOR_STD_M, FLOOR_STD_RAD, CovarianceScale,
-                                            calibrate, covariance_coverage, mahalanobis_sq,
-                                            pose_error_vectors)
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource
@@ -112,7 +129,7 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
     scale = getattr(estimator, "covariance_scale", None)
     material: list[ExampleFrame] = []
     depth_acc = mt.DepthAccumulator()
-    size = tuple(estimator.input_size)
+    size = (int(estimator.input_size[0]), int(estimator.input_size[1]))
     bar = tqdm(desc=f"evaluate {estimator.name}", unit="frame", disable=not progress,
                total=len(source) if source.random_access else None)
     for frame in source:
@@ -161,15 +178,8 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
                                          np.ones_like(maps["weights"]) if uniform_weights
                                          else maps["weights"], maps["endpoint_error_m"], pos,
                                          rot))
-        if est.cov_raw is not None and scale is not None and est.quality >= min_quality:
-            errors = pose_error_vectors(est.pose_cam_to_world, gt)
-            for (e, c), err, raw in zip(cov_frames.values(), errors,
-                                        (est.cov_raw.position, est.cov_raw.rotation)):
-                e.append(err)
-                c.append(raw)
-            row["cov_mahalanobis_sq_position"] = float(mahalanobis_sq(
-                errors[0][None], _published(est.cov_raw.position[None], scale.position,
-                                            FLOOR_STD_M))[0])
+        if scale is not None and est.prediction is not None:
+            row.update(_published_covariance(est, gt, scale, min_quality, cov_frames))
         row.update(_pose_fields("est", est.pose_cam_to_world if est.ok else None))
         row.update(_pose_fields("gt", gt))
         rows.append(row)
@@ -187,9 +197,24 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
     return result
 
 
-def _published(raw: Any, k: float, floor_std: float) -> np.ndarray:
-    """Blocks of the published covariance from raw blocks (n, 3, 3): k raw + floor^2 I."""
-    return k * np.asarray(raw, dtype=np.float64) + floor_std ** 2 * np.eye(3)
+def _published_covariance(est: Estimate, gt: np.ndarray, scale: CovarianceScale,
+                          min_quality: float,
+                          cov_frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]]
+                          ) -> dict[str, float]:
+    """The frame's Mahalanobis distance under the published covariance, if it is published.
+
+    A published frame's error vectors and raw covariance blocks are added to ``cov_frames``.
+    """
+    assert est.prediction is not None
+    raw = decide(est.prediction, RobotFrames.identity(), scale, min_quality).raw_covariance
+    if raw is None:
+        return {}
+    errors = pose_error_vectors(est.pose_cam_to_world, gt)
+    for (e, c), err, block in zip(cov_frames.values(), errors, (raw.position, raw.rotation)):
+        e.append(err)
+        c.append(block)
+    return {"cov_mahalanobis_sq_position": float(mahalanobis_sq(
+        errors[0][None], published_block(raw.position[None], scale.position, FLOOR_STD_M))[0])}
 
 
 def covariance_summary(frames: dict[str, tuple[np.ndarray, np.ndarray]],
@@ -210,7 +235,8 @@ def covariance_summary(frames: dict[str, tuple[np.ndarray, np.ndarray]],
         ab, ba = calibrate(e[a], c[a], e[b], c[b]), calibrate(e[b], c[b], e[a], c[a])
         inside = (ab.check_coverage * ab.check_frames + ba.check_coverage * ba.check_frames
                   ) / len(e)
-        out[name] = {"scale": k, "coverage_95": covariance_coverage(e, _published(c, k, floor)),
+        coverage = covariance_coverage(e, published_block(c, k, floor))
+        out[name] = {"scale": k, "coverage_95": coverage,
                      "held_out_scales": [ab.scale, ba.scale], "held_out_coverage_95": inside}
     return out
 

@@ -1,6 +1,6 @@
-"""Evaluation metrics as pure numpy functions (METHOD.md, Evaluation).
+"""Evaluation metrics as pure numpy functions (docs/method.md, Evaluation).
 
-Pose errors come from :func:`structpose_ros.geometry.pose_errors` (position in metres,
+Pose errors come from :func:`structpose_ros.core.geometry.pose_errors` (position in metres,
 rotation angle arccos((trace(R_gt^T R) - 1) / 2) in degrees). A frame without a pose (a
 degenerate alignment) has infinite errors: it counts in every median and never as within a
 threshold; means are taken over the frames with a pose.

@@ -8,7 +8,7 @@ from typing import Any
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Sizes of the structpose network (METHOD.md, supplemental architecture tables).
+    """Sizes of the structpose network (docs/method.md, supplemental architecture tables).
 
     ``input_width`` x ``input_height`` is the image size the network is trained and run at
     (pixels, both divisible by 8). Outputs are at 1/8 (scene coordinates, depth, weights)
@@ -18,7 +18,7 @@ class ModelConfig:
     input_width: int = 640
     input_height: int = 480
     #: Scene-coordinate head: channels of its two hidden convolutions and their kernel size.
-    #: The supplement lists 1x1 kernels on 256 channels; METHOD.md settles on 3x3 on
+    #: The supplement lists 1x1 kernels on 256 channels; docs/method.md settles on 3x3 on
     #: layer2's 128 channels (main text, DSAC++).
     scene_channels: int = 256
     scene_kernel: int = 3

@@ -1,7 +1,7 @@
 """Differentiable weighted Kabsch alignment (the paper's SVD layer).
 
 Given camera-frame points A, scene points B and weights w it finds the rigid (R, T) that
-minimises sum_i w_i |b_i - R a_i - T|^2 (METHOD.md step 8):
+minimises sum_i w_i |b_i - R a_i - T|^2 (docs/method.md, step 8):
 
     mu_A = sum w a / sum w,  mu_B likewise,  H = (A - mu_A)^T W (B - mu_B)
     U S V^T = svd(H),  d = det(V U^T),  R = V diag(1, 1, d) U^T,  T = mu_B - R mu_A
@@ -23,6 +23,8 @@ denominator is softened so the gradient stays finite, and ``ok`` is False.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 #: A batch element whose weights sum to at most this is degenerate (no pose).
@@ -35,7 +37,7 @@ class _ProcrustesRotation(torch.autograd.Function):
     """R = V diag(1, 1, det(V U^T)) U^T from H = U S V^T, with a finite backward pass."""
 
     @staticmethod
-    def forward(ctx, H: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(ctx: Any, H: torch.Tensor) -> torch.Tensor:  # noqa: D102
         U, S, Vh = torch.linalg.svd(H)
         V = Vh.transpose(-1, -2)
         d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
@@ -47,7 +49,7 @@ class _ProcrustesRotation(torch.autograd.Function):
         return R
 
     @staticmethod
-    def backward(ctx, G: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def backward(ctx: Any, G: torch.Tensor) -> torch.Tensor:  # noqa: D102
         U, S, V, D = ctx.saved_tensors
         sigma = S * D
         den = sigma.unsqueeze(-1) + sigma.unsqueeze(-2)

@@ -1,4 +1,4 @@
-"""The structpose network (METHOD.md steps 2-8).
+"""The structpose network (docs/method.md, steps 2-8).
 
 Image (B, 3, H, W) -> ResNet-34 trunk -> scene coordinates at 1/8, proximity depth at 1/8
 and 1/16 (LinkNet decoder), camera points by unprojecting the 1/8 depth with K, a weight per
@@ -115,6 +115,11 @@ class StructPoseNet(nn.Module):
     checkpoint stores them as named fields of their own.
     """
 
+    pixel_mean: torch.Tensor
+    pixel_std: torch.Tensor
+    scene_mean: torch.Tensor
+    mean_depth: torch.Tensor
+
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or ModelConfig()
@@ -130,7 +135,7 @@ class StructPoseNet(nn.Module):
         self.depth_head8 = _head(128, c.depth_head8_channels, 1)
         w1, w2, w3 = c.weight_channels
         # The supplement's padding 0 would shrink the map by 6 cells and break the pairing
-        # of weights with points: padding 1 keeps the 1/8 grid (METHOD.md step 7).
+        # of weights with points: padding 1 keeps the 1/8 grid (docs/method.md, step 7).
         self.weight_net = nn.Sequential(
             nn.Conv2d(6, w1, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(w1, w2, 3, padding=1), nn.ReLU(inplace=True),

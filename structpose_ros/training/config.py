@@ -10,7 +10,6 @@ equal.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -32,13 +31,13 @@ class TrainConfig:
     Stage 1 (geometry) minimises L_geom = |C - C^|_1 + |D - D^|_1 + alpha |D_1/2 - D^_1/2|_1
     on mean-centred scene coordinates (metres) and proximity depth; stage 2 (pose) minimises
     L_pose = |R - R^|_1 + |T - T^|_1 with the weighting CNN at ``stage2_lr_weights`` and every
-    other parameter at ``stage2_lr_other``, BatchNorm statistics frozen (METHOD.md).
+    other parameter at ``stage2_lr_other``, BatchNorm statistics frozen (docs/method.md).
     """
 
     #: Network input size in pixels (multiples of 8); images and K are resized to it.
     input_width: int = 640
     input_height: int = 480
-    #: Kernel size of the scene-coordinate head's hidden convolutions (METHOD.md step 3).
+    #: Kernel size of the scene-coordinate head's hidden convolutions (docs/method.md, step 3).
     scene_kernel: int = 3
     #: Seeds the initial weights, the frame order and the augmentation.
     seed: int = 0
@@ -92,11 +91,26 @@ class TrainConfig:
     backbone_weights: str = ""
 
     def __post_init__(self) -> None:
+        self._check_sizes()
+        self._check_ranges()
+        for name in ("stage1_schedule", "stage2_schedule"):
+            if getattr(self, name) not in SCHEDULES:
+                raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
+                                  f"got {getattr(self, name)!r}")
+
+    def _check_sizes(self) -> None:
         for name in ("input_width", "input_height"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0 or value % 8:
                 raise ConfigError(f"TrainConfig.{name} must be a positive multiple of 8, "
                                   f"got {value!r}")
+        if self.shift_max_px % 8:
+            raise ConfigError(f"TrainConfig.shift_max_px must be a multiple of 8 (the output "
+                              f"stride), got {self.shift_max_px}")
+        if self.scene_kernel % 2 != 1:
+            raise ConfigError(f"TrainConfig.scene_kernel must be odd, got {self.scene_kernel}")
+
+    def _check_ranges(self) -> None:
         positive = ("batch_size", "stage1_lr_step_epochs")
         for name in positive:
             if getattr(self, name) < 1:
@@ -110,18 +124,9 @@ class TrainConfig:
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("stage1_schedule", "stage2_schedule"):
-            if getattr(self, name) not in SCHEDULES:
-                raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
-                                  f"got {getattr(self, name)!r}")
-        if self.shift_max_px % 8:
-            raise ConfigError(f"TrainConfig.shift_max_px must be a multiple of 8 (the output "
-                              f"stride), got {self.shift_max_px}")
         for name in ("jitter_brightness", "jitter_contrast", "jitter_saturation"):
             if getattr(self, name) >= 1:
                 raise ConfigError(f"TrainConfig.{name} must be < 1, got {getattr(self, name)}")
-        if self.scene_kernel % 2 != 1:
-            raise ConfigError(f"TrainConfig.scene_kernel must be odd, got {self.scene_kernel}")
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -270,51 +275,3 @@ def profiles_yaml() -> str:
               "# `profile: NAME` to start from); flags override both.\n")
     body = {name: profile(name).to_dict() for name in PROFILES}
     return header + yaml.safe_dump(body, sort_keys=False)
-
-
-# ----------------------------------------------------------------------------- flags
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--profile``, ``--config`` and one flag per :class:`TrainConfig` field (default: unset)."""
-    group = parser.add_argument_group("training configuration (profile < --config file < flags)")
-    group.add_argument("--profile", default=None, choices=sorted(PROFILES),
-                       help="base profile (default: paper, or the --config file's `profile`)")
-    group.add_argument("--config", default=None, metavar="YAML",
-                       help="YAML file of training config fields")
-    for f in fields(TrainConfig):
-        kind = type(f.default)
-        dest = f"cfg_{f.name}"
-        if kind is bool:
-            group.add_argument(_flag(f.name), dest=dest, default=None,
-                               action=argparse.BooleanOptionalAction,
-                               help=f"(default {f.default})")
-        else:
-            metavar = "FILE" if f.name == "backbone_weights" else kind.__name__.upper()
-            group.add_argument(_flag(f.name), dest=dest, default=None, type=kind,
-                               metavar=metavar, help=f"(default {f.default!r})")
-
-
-def flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The field values given explicitly on the command line."""
-    out = {}
-    for f in fields(TrainConfig):
-        value = getattr(args, f"cfg_{f.name}", None)
-        if value is not None:
-            out[f.name] = value
-    return out
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The configuration the flags of :func:`add_config_arguments` describe."""
-    name = args.profile
-    if name is None and args.config is None:
-        name = "paper"
-    if args.config is not None and name is not None:
-        data = load_yaml(args.config)
-        if "profile" in data and data["profile"] != name:
-            raise ConfigError(f"--profile {name} contradicts {args.config}: profile "
-                              f"{data['profile']}")
-    return build_config(name or "paper", args.config, flag_overrides(args))

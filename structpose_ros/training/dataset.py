@@ -1,8 +1,8 @@
 """Training samples: frames resized to the network input, targets, statistics, augmentation.
 
 Each source frame is *prepared* once (:func:`prepare_frame`): the colour image resized to the
-input size exactly as :class:`structpose_ros.inference.Relocalizer` resizes it at run time
-(area averaging when shrinking), K scaled with :func:`structpose_ros.geometry.
+input size exactly as :class:`structpose_ros.model.relocalizer.Relocalizer` resizes it at run time
+(area averaging when shrinking), K scaled with :func:`structpose_ros.core.geometry.
 resize_intrinsics`, and the depth / scene-coordinate targets computed from the
 *full-resolution* depth by block medians (:mod:`structpose_ros.training.targets`) - depth is
 never interpolated across invalid pixels.
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from structpose_ros.geometry import resize_intrinsics, scene_coordinates
+from structpose_ros.core.geometry import resize_intrinsics, scene_coordinates
 from structpose_ros.training import targets as tg
 from structpose_ros.training.config import TrainConfig
 from structpose_ros.training.sources import FrameSource, SourceError, SourceFrame
@@ -104,6 +104,8 @@ class _StatisticsAccumulator:
         self.count = 0
 
     def add(self, frame: SourceFrame) -> None:
+        # prepare_frame, which runs first, refuses frames without depth or pose
+        assert frame.depth_m is not None and frame.pose_cam_to_world is not None
         pts, valid = scene_coordinates(frame.depth_m, frame.pose_cam_to_world, frame.K)
         self.sum_xyz += pts[valid].sum(0)
         self.sum_depth += float(np.asarray(frame.depth_m, dtype=np.float64)[valid].sum())
@@ -113,7 +115,8 @@ class _StatisticsAccumulator:
         if self.count == 0:
             raise SourceError(f"{where}: no valid depth pixel in the training frames")
         mean = self.sum_xyz / self.count
-        return SceneStatistics(tuple(float(x) for x in mean), self.sum_depth / self.count,
+        return SceneStatistics((float(mean[0]), float(mean[1]), float(mean[2])),
+                               self.sum_depth / self.count,
                                self.count)
 
 
@@ -128,7 +131,7 @@ class TrainingData:
     def __init__(self, source: FrameSource, input_size: tuple[int, int], cache: bool = True,
                  progress: bool = True, log: Callable[[str], None] = print) -> None:
         self.source = source
-        self.input_size = tuple(input_size)
+        self.input_size: tuple[int, int] = (int(input_size[0]), int(input_size[1]))
         self.cache = cache or not source.random_access
         acc = _StatisticsAccumulator()
         self.frames: list[PreparedFrame] = []

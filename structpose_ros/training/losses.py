@@ -1,4 +1,4 @@
-"""The two training losses (METHOD.md, Training).
+"""The two training losses (docs/method.md, Training).
 
 Geometry (stage 1), per batch::
 

@@ -3,10 +3,10 @@
 ``SCENE_OR_BAG`` on the command line is one of
 
 * a scene folder in the 7-Scenes layout (``TrainSplit.txt`` / ``TestSplit.txt`` / ``seq-*``):
-  read with :class:`structpose_ros.data.sevenscenes.SevenScenesScene` and its ``scene.yaml``;
+  read with :class:`structpose_ros.datasets.sevenscenes.SevenScenesScene` and its ``scene.yaml``;
   ``split`` picks the sequences;
 * an MCAP bag (``.mcap`` file) or a folder holding ``.mcap`` files (all of them, sorted by
-  name): read with :mod:`structpose_ros.training.bag_source`; a bag is one recording, so
+  name): read with :mod:`structpose_ros.bag.poses`; a bag is one recording, so
   ``split`` does not apply to it.
 
 Every frame comes as a :class:`SourceFrame`: colour image, depth registered to it (NaN =
@@ -20,11 +20,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from structpose_ros.data.sevenscenes import SPLIT_FILES, SevenScenesScene
-from structpose_ros.training.bag_source import BagReadStats, BagSourceConfig, iter_bag_frames
+from structpose_ros.bag.poses import BagReadStats, BagSourceConfig, iter_bag_frames
+from structpose_ros.bag.reader import BagError, BagFrame, find_bags
+from structpose_ros.core.camera import CameraError, Rectifier, has_distortion
+from structpose_ros.datasets.sevenscenes import SPLIT_FILES, SevenScenesScene
 
 
 class SourceError(ValueError):
@@ -82,19 +83,6 @@ def is_scene_folder(path: Path) -> bool:
                               or any(p.is_dir() for p in path.glob("seq-*")))
 
 
-def bag_files(path: Path) -> list[Path]:
-    """The ``.mcap`` files ``path`` stands for (a file, or the files in a folder)."""
-    if path.is_file():
-        if path.suffix != ".mcap":
-            raise SourceError(f"{path}: not an .mcap bag (and not a scene folder)")
-        return [path]
-    files = sorted(path.glob("*.mcap")) if path.is_dir() else []
-    if not files:
-        raise SourceError(f"{path}: neither a scene folder in the 7-Scenes layout (split files "
-                          "or seq-* folders) nor an .mcap bag or folder of .mcap files")
-    return files
-
-
 class FrameSource:
     """Frames of one scene folder or set of bags, in a fixed order.
 
@@ -108,7 +96,7 @@ class FrameSource:
         self.config = config or SourceConfig()
         self.need_pose = need_pose
         self.bag_stats = BagReadStats()
-        self._map_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._rectifier = Rectifier()
         if is_scene_folder(self.path):
             self.kind = "scene"
             self.scene: SevenScenesScene | None = SevenScenesScene(self.path, self.config.split)
@@ -120,7 +108,10 @@ class FrameSource:
         else:
             self.kind = "bag"
             self.scene = None
-            self.bags = bag_files(self.path)
+            try:
+                self.bags = find_bags(self.path)
+            except BagError as err:
+                raise SourceError(str(err)) from None
             self.indices = []
 
     @property
@@ -165,72 +156,16 @@ class FrameSource:
                 if self.config.max_frames and kept >= self.config.max_frames:
                     return
 
-    def _from_bag(self, bag: Path, frame, pose: np.ndarray | None) -> SourceFrame:
+    def _from_bag(self, bag: Path, frame: BagFrame, pose: np.ndarray | None) -> SourceFrame:
         rgb, depth = frame.rgb, frame.depth_m
-        D = np.asarray(frame.D, dtype=np.float64)
-        if D.size and np.any(D != 0):
-            rgb, depth = self._undistort(frame, rgb, depth, D)
+        if has_distortion(frame.D):
+            try:
+                rgb = self._rectifier.rgb(rgb, frame.K, frame.D, frame.distortion_model)
+                if depth is not None:
+                    depth = self._rectifier.depth(depth, frame.K, frame.D,
+                                                  frame.distortion_model)
+            except CameraError as err:
+                raise SourceError(f"{bag}: {frame.frame_id}: {err}") from None
         return SourceFrame(rgb=rgb, depth_m=depth, pose_cam_to_world=pose,
                            K=np.asarray(frame.K, dtype=np.float64),
                            name=f"{bag.stem}@{frame.stamp_ns}", stamp_ns=frame.stamp_ns)
-
-    def _undistort(self, frame, rgb: np.ndarray, depth: np.ndarray | None, D: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Remove lens distortion, keeping K (colour bilinear, depth nearest)."""
-        model = frame.distortion_model
-        h, w = rgb.shape[:2]
-        key = (model, tuple(np.asarray(frame.K).ravel()), tuple(D), w, h)
-        if key not in self._map_cache:
-            K = np.asarray(frame.K, dtype=np.float64)
-            if model in ("plumb_bob", "rational_polynomial"):
-                maps = cv2.initUndistortRectifyMap(K, D, None, K, (w, h), cv2.CV_32FC1)
-            elif model == "equidistant":
-                maps = cv2.fisheye.initUndistortRectifyMap(K, D[:4], np.eye(3), K, (w, h),
-                                                           cv2.CV_32FC1)
-            else:
-                raise SourceError(f"{frame.frame_id}: CameraInfo.distortion_model {model!r} "
-                                  "is not supported (plumb_bob, rational_polynomial, "
-                                  "equidistant)")
-            self._map_cache[key] = maps
-        mx, my = self._map_cache[key]
-        rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        if depth is not None:
-            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=float("nan"))
-        return rgb, depth
-
-
-def add_source_arguments(parser, split_default: str = "train") -> None:
-    """Flags choosing frames of a scene folder or bag (shared by train and evaluate)."""
-    d = BagSourceConfig()
-    group = parser.add_argument_group("frames (scene folder or bag)")
-    group.add_argument("--split", choices=("train", "test", "all"), default=split_default,
-                       help=f"scene folders: which split's sequences (default {split_default})")
-    group.add_argument("--frame-step", type=int, default=1, help="use every n-th frame")
-    group.add_argument("--max-frames", type=int, default=0, help="at most this many frames")
-    group.add_argument("--image-topic", default=d.image_topic, help="bags: colour image topic")
-    group.add_argument("--camera-info-topic", default=d.camera_info_topic,
-                       help="bags: CameraInfo topic of the colour image")
-    group.add_argument("--depth-topic", default=d.depth_topic,
-                       help="bags: depth registered to the colour image ('' for none)")
-    group.add_argument("--pose-topic", default=d.pose_topic,
-                       help="bags: camera pose topic (PoseStamped, PoseWithCovarianceStamped or "
-                            "Odometry), unless --tf-world-frame is given")
-    group.add_argument("--tf-world-frame", default="",
-                       help="bags: take the camera pose from /tf + /tf_static relative to this "
-                            "frame (e.g. map)")
-    group.add_argument("--tf-camera-frame", default="",
-                       help="bags: camera frame for the tf lookup (default: the image frame_id)")
-    group.add_argument("--max-pose-gap-s", type=float, default=d.max_pose_gap_s,
-                       help="bags: longest gap between pose samples to interpolate across")
-
-
-def source_config_from_args(args) -> SourceConfig:
-    """The :class:`SourceConfig` of the flags of :func:`add_source_arguments`."""
-    bag = BagSourceConfig(image_topic=args.image_topic, camera_info_topic=args.camera_info_topic,
-                          depth_topic=args.depth_topic, pose_topic=args.pose_topic,
-                          tf_world_frame=args.tf_world_frame,
-                          tf_camera_frame=args.tf_camera_frame,
-                          max_pose_gap_s=args.max_pose_gap_s)
-    return SourceConfig(split=args.split, frame_step=args.frame_step,
-                        max_frames=args.max_frames, bag=bag)

@@ -6,12 +6,12 @@ pixels) has cells whose column ``c`` covers input pixels ``[s c - o, s (c + 1) -
 
 * Depth target of a cell: the median of the valid full-resolution depth pixels whose centres
   fall into the cell (a block of ``s * W0 / W`` full-resolution pixels a side), 0 when the
-  block holds no valid pixel ("invalid = 0", METHOD.md). The median keeps depth
+  block holds no valid pixel ("invalid = 0", docs/method.md). The median keeps depth
   discontinuities sharp where a bilinear resize would invent depths between surfaces and
   mix in invalid pixels.
 * Scene-coordinate target of a 1/8 cell: the cell's target depth unprojected along the ray
   through the cell centre, input pixel ``((c + 0.5) * 8 - 0.5, (r + 0.5) * 8 - 0.5)``, then
-  moved to the world with the camera-to-world pose (:func:`structpose_ros.geometry.
+  moved to the world with the camera-to-world pose (:func:`structpose_ros.core.geometry.
   scene_coordinates` on the output grid's K). These are exactly the points the network's own
   camera branch produces from a perfect depth, so perfect predictions give the exact pose
   through Kabsch; a per-cell median of full-resolution scene coordinates would not.
@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from structpose_ros.geometry import output_intrinsics, scene_coordinates
+from structpose_ros.core.geometry import output_intrinsics, scene_coordinates
 
 #: Output strides of the network: scene coordinates / depth, and the half-resolution depth.
 STRIDE = 8

@@ -1,4 +1,4 @@
-"""The two-stage training loop (METHOD.md, Training): geometry, then pose.
+"""The two-stage training loop (docs/method.md, Training): geometry, then pose.
 
 Stage 1 trains everything on L_geom with Adam. Stage 2 trains on L_pose through the
 weighted Kabsch layer with two Adam parameter groups, the weighting CNN at
@@ -24,20 +24,26 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 import torch
 import yaml
 from tqdm import tqdm
 
-from structpose_ros.checkpoint import CameraModel, load_checkpoint, save_checkpoint
-from structpose_ros.geometry import rotation_error_deg
+from structpose_ros.core.camera import CameraModel
+from structpose_ros.core.geometry import rotation_error_deg
+from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from structpose_ros.model.config import ModelConfig
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.model.network import StructPoseNet, load_backbone_weights
 from structpose_ros.training.config import TrainConfig, from_dict
-from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate, epoch_order
+from structpose_ros.training.dataset import (
+    GeometryDataset,
+    TrainingData,
+    collate,
+    epoch_order,
+)
 from structpose_ros.training.losses import geometry_loss, pose_loss
 
 STATE_FORMAT = "structpose_ros.training_state"
@@ -80,7 +86,7 @@ def lr_factor(schedule: str, progress: float, epoch: int, config: TrainConfig,
 
 def rng_state() -> dict[str, Any]:
     """Global RNG states (torch, numpy, python) as tensors and plain lists."""
-    np_state = np.random.get_state()
+    np_state = cast(tuple[Any, ...], np.random.get_state())
     py_state = random.getstate()
     return {"torch": torch.get_rng_state(),
             "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]),
@@ -153,7 +159,7 @@ class Trainer:
         config: the training configuration.
         data: prepared training frames (their statistics set the model's scene mean and a).
         out_dir: where checkpoints and logs go.
-        device: a torch device (see :func:`structpose_ros.inference.select_device`).
+        device: a torch device (see :func:`structpose_ros.model.relocalizer.select_device`).
         progress: show tqdm bars.
         log: callable taking one message line.
         provenance: free-form strings stored in the checkpoints (e.g. the data source).
@@ -299,17 +305,10 @@ class Trainer:
             set_rng_state(state["rng"])
             result.epochs.update({int(k): v for k, v in state.get("epochs_run", {}).items()})
         for stage in (1, 2):
+            if self._stage_done(state, stage, net, result):
+                continue
             epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
             start, opt_state = 0, None
-            if state is not None and (stage < state["stage"] or (
-                    stage == state["stage"] and state["stage_complete"])):
-                if stage == 1 and not result.geometry_path.is_file():
-                    if state["stage"] == 1:
-                        self._save_model(net, result.geometry_path, 1, result.epochs)
-                    else:
-                        self.log(f"warning: {result.geometry_path} is missing and cannot be "
-                                 "rebuilt from a pose-stage checkpoint")
-                continue
             if state is not None and stage == state["stage"]:
                 start, opt_state = state["epochs_done"], state["optimizer"]
             opt = self.optimizer(net, stage)
@@ -324,6 +323,20 @@ class Trainer:
         self.log(f"model written to {result.model_path} (geometry stage only: "
                  f"{result.geometry_path})")
         return result
+
+    def _stage_done(self, state: dict[str, Any] | None, stage: int, net: StructPoseNet,
+                    result: TrainResult) -> bool:
+        """Whether a resumed run finished ``stage`` already (rebuilding geometry.pt if it can)."""
+        if state is None or not (stage < state["stage"] or (
+                stage == state["stage"] and state["stage_complete"])):
+            return False
+        if stage == 1 and not result.geometry_path.is_file():
+            if state["stage"] == 1:
+                self._save_model(net, result.geometry_path, 1, result.epochs)
+            else:
+                self.log(f"warning: {result.geometry_path} is missing and cannot be "
+                         "rebuilt from a pose-stage checkpoint")
+        return True
 
     def _run_stage(self, net: StructPoseNet, opt: torch.optim.Adam, stage: int, start: int,
                    epochs: int, elapsed: dict[int, float], steps_log: _CsvLog,
@@ -419,12 +432,12 @@ class Trainer:
         cam = out.cam_coords.flatten(2).transpose(1, 2)
         scene = out.scene_coords.flatten(2).transpose(1, 2)
         R, t, ok = weighted_kabsch(cam, scene, weights)
-        loss = pose_loss(R, t, ok, batch["pose"])
-        row = {"loss": float(loss.total.detach()), "rotation_l1": float(loss.rotation),
-               "translation_l1": float(loss.translation), "failed": float((~ok).sum())}
+        ploss = pose_loss(R, t, ok, batch["pose"])
+        row = {"loss": float(ploss.total.detach()), "rotation_l1": float(ploss.rotation),
+               "translation_l1": float(ploss.translation), "failed": float((~ok).sum())}
         if bool(ok.any()):
             opt.zero_grad(set_to_none=True)
-            loss.total.backward()
+            ploss.total.backward()
             self._clip(net)
             opt.step()
             with torch.no_grad():

@@ -1,0 +1,25 @@
+"""Process set-up that must happen before torch is imported, done by the entry points only.
+
+On 2-thread CPUs OpenMP threads that spin-wait between ops stall tiny ops by ~15 ms and take
+the CPU from the executor and the camera driver; ``OMP_WAIT_POLICY=PASSIVE`` makes them
+sleep. libgomp reads the variable once, when torch loads it, so :func:`prepare_process` must
+run before the first ``import torch``; the ``structpose`` and ``relocalize`` entry points call
+it first thing. A value the user set is kept.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+#: Environment variables set (when unset) before torch loads.
+PROCESS_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def prepare_process() -> None:
+    """Set :data:`PROCESS_ENVIRONMENT` defaults; warn when torch is already imported."""
+    if "torch" in sys.modules:
+        print("structpose_ros: torch was imported before the process environment was set; "
+              "OMP_WAIT_POLICY may not take effect", file=sys.stderr)
+    for key, value in PROCESS_ENVIRONMENT.items():
+        os.environ.setdefault(key, value)

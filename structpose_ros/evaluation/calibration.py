@@ -1,0 +1,79 @@
+"""Fitting the covariance scales on held-out frames (``structpose calibrate``).
+
+:func:`collect` runs the model over the bags' frames (those the node would publish a pose
+for, i.e. with quality >= ``--min-quality``) and fits the two factors of
+:mod:`structpose_ros.core.covariance` so that 95% of the camera position errors fall inside
+the 95% ellipsoid of ``k_pos S`` and 95% of the rotation errors inside that of
+``k_rot C_rot``. Fit on frames the model was not trained on (a held-out sequence, like the
+ones the robot will see); ``--check BAG`` reports the coverage the factors give on other
+frames, and without it the first half of the frames is fitted and the second half checked.
+``--write`` stores the factors in the checkpoint's ``extra["covariance_scale"]``, where the
+node and ``structpose replay`` pick them up.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from structpose_ros.core.covariance import (
+    DEFAULT_COVARIANCE_SCALE,
+    CalibrationResult,
+    calibrate,
+    pose_error_vectors,
+)
+from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.evaluation.replay import Predictor, run_frames
+
+
+@dataclass
+class CalibrationData:
+    """Per posed frame: position / rotation errors and the raw covariance blocks."""
+
+    position_errors: np.ndarray   # (N, 3) metres, scene frame
+    position_covs: np.ndarray     # (N, 3, 3) S
+    rotation_errors: np.ndarray   # (N, 3) radians, scene axes
+    rotation_covs: np.ndarray     # (N, 3, 3) C_rot
+
+    def __len__(self) -> int:
+        return len(self.position_errors)
+
+    def part(self, index: slice) -> "CalibrationData":
+        """The frames selected by ``index``."""
+        return CalibrationData(self.position_errors[index], self.position_covs[index],
+                               self.rotation_errors[index], self.rotation_covs[index])
+
+
+def collect(relocalizer: Predictor, bags: list[Path], min_quality: float,
+            progress: bool = True) -> CalibrationData:
+    """Errors and raw covariances of the frames of ``bags`` that would be published."""
+    from tqdm import tqdm
+
+    ep, cp, er, cr = [], [], [], []
+    for bag in bags:
+        for r in tqdm(run_frames(relocalizer, bag, RobotFrames.identity(),
+                                 DEFAULT_COVARIANCE_SCALE, min_quality),
+                      desc=f"calibrate {bag.name}", unit="frame", disable=not progress,
+                      file=sys.stderr):
+            raw = r.decision.raw_covariance
+            if raw is None or r.gt is None or r.prediction is None:
+                continue
+            dp, dtheta = pose_error_vectors(r.prediction.pose_cam_to_world, r.gt)
+            ep.append(dp)
+            er.append(dtheta)
+            cp.append(raw.position)
+            cr.append(raw.rotation)
+    return CalibrationData(np.array(ep).reshape(-1, 3), np.array(cp).reshape(-1, 3, 3),
+                           np.array(er).reshape(-1, 3), np.array(cr).reshape(-1, 3, 3))
+
+
+def fit(fit_data: CalibrationData, check_data: CalibrationData
+        ) -> tuple[CalibrationResult, CalibrationResult]:
+    """(position, rotation) calibration results."""
+    return (calibrate(fit_data.position_errors, fit_data.position_covs,
+                      check_data.position_errors, check_data.position_covs),
+            calibrate(fit_data.rotation_errors, fit_data.rotation_covs,
+                      check_data.rotation_errors, check_data.rotation_covs))

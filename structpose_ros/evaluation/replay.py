@@ -1,0 +1,130 @@
+"""The node's work offline: a checkpoint over every frame of a bag, without a ROS graph.
+
+:func:`run_frames` runs :class:`~structpose_ros.model.relocalizer.Relocalizer` over the frames
+of a bag (as :func:`~structpose_ros.bag.reader.read_frames` pairs them) and decides for each,
+with the node's own :func:`~structpose_ros.core.publish.decide`, what the node would publish,
+so a frame replayed here and one sent through the node give the same pose.
+:func:`summarise` scores the published poses against the bag's ground truth.
+``structpose replay`` (:mod:`structpose_ros.tools.replay`) writes them into a bag; ``structpose
+calibrate`` fits the covariance scales on them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from structpose_ros.bag.reader import PairingStats, read_frames
+from structpose_ros.core.camera import Rectifier, has_distortion
+from structpose_ros.core.covariance import (
+    CovarianceScale,
+    covariance_coverage,
+    pose_error_vectors,
+)
+from structpose_ros.core.geometry import pose_errors
+from structpose_ros.core.publish import PosePrediction, PublishDecision, decide
+from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.evaluation import metrics as mt
+from structpose_ros.msgs.topics import FrameTopics
+
+
+class Predictor(Protocol):
+    """What :func:`run_frames` calls (a :class:`~structpose_ros.model.relocalizer.Relocalizer`)."""
+
+    def predict(self, rgb: np.ndarray, K: np.ndarray) -> PosePrediction:  # noqa: D102
+        ...
+
+
+@dataclass
+class FrameResult:
+    """One bag frame through the model: what was predicted, decided and what is true.
+
+    ``prediction`` None when the frame was refused before the model ran (``distortion``);
+    ``decision.pose`` the published poses (None when refused, ``reason`` says why);
+    ``gt`` the bag's camera-to-scene pose (None when the bag has none).
+    """
+
+    stamp_ns: int
+    frame_id: str
+    prediction: PosePrediction | None
+    decision: PublishDecision
+    gt: np.ndarray | None
+
+    @property
+    def reason(self) -> str:
+        """"" for a published frame, else why it was refused."""
+        return self.decision.reason
+
+
+def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
+               covariance_scale: CovarianceScale, min_quality: float,
+               topics: FrameTopics | None = None, rectify_images: bool = False,
+               stats: PairingStats | None = None) -> Iterator[FrameResult]:
+    """:class:`FrameResult` of every frame of ``bag``, in bag order (default topics)."""
+    rectifier = Rectifier()
+    for frame in read_frames(bag, topics or FrameTopics(), stats):
+        rgb = frame.rgb
+        if has_distortion(frame.D):
+            if not rectify_images:
+                yield FrameResult(frame.stamp_ns, frame.frame_id, None, PublishDecision(
+                    None, None, "distortion", "non-zero distortion and rectify is off"),
+                    frame.pose_cam_to_world)
+                continue
+            rgb = rectifier.rgb(rgb, frame.K, frame.D, frame.distortion_model)
+        pred = relocalizer.predict(rgb, frame.K)
+        yield FrameResult(frame.stamp_ns, frame.frame_id, pred,
+                          decide(pred, frames, covariance_scale, min_quality),
+                          frame.pose_cam_to_world)
+
+
+@dataclass
+class Summary:
+    """Evaluation of a run: errors of the posed frames, coverage, covariance calibration."""
+
+    frames: int
+    posed: int
+    median_position_m: float
+    median_rotation_deg: float
+    within_5cm_5deg: float        # share of all frames (unposed ones count as failures)
+    covariance_coverage_95: float  # share of posed frames inside their 95% position ellipsoid
+    rotation_coverage_95: float    # the same for the rotation block
+
+    def table(self) -> str:
+        """Plain-text table."""
+        rows = [("frames", f"{self.frames}"),
+                ("posed (coverage)", f"{self.posed} ({self.posed / max(self.frames, 1):.1%})"),
+                ("median position error", f"{self.median_position_m * 100:.1f} cm"),
+                ("median rotation error", f"{self.median_rotation_deg:.2f} deg"),
+                ("within 5 cm and 5 deg", f"{self.within_5cm_5deg:.1%} of frames"),
+                ("inside 95% ellipsoid (position)", f"{self.covariance_coverage_95:.1%} of "
+                                                    "posed frames"),
+                ("inside 95% ellipsoid (rotation)", f"{self.rotation_coverage_95:.1%} of "
+                                                    "posed frames")]
+        width = max(len(k) for k, _ in rows)
+        return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def summarise(results: list[FrameResult], frames: RobotFrames) -> Summary:
+    """Errors of the posed frames against their ground truth (mapped into the map frame)."""
+    with_gt = [(r.decision.pose, r.gt) for r in results if r.gt is not None]
+    posed = [(p, g) for p, g in with_gt if p is not None]
+    if not posed:
+        nan = float("nan")
+        return Summary(len(with_gt), 0, nan, nan, 0.0, nan, nan)
+    est = np.stack([p.camera_in_map for p, _ in posed])
+    gt = np.stack([frames.camera_in_map(g) for _, g in posed])
+    t_err, r_err = pose_errors(est, gt)
+    unposed = np.full(len(with_gt) - len(posed), np.inf)
+    within = mt.share_within(np.concatenate([t_err, unposed]), np.concatenate([r_err, unposed]),
+                             *mt.POSE_THRESHOLDS[0])
+    errors = [pose_error_vectors(p.base_in_map, frames.base_in_map(g)) for p, g in posed]
+    pos_cov = covariance_coverage(np.array([d[0] for d in errors]),
+                                  np.stack([p.covariance[:3, :3] for p, _ in posed]))
+    rot_cov = covariance_coverage(np.array([d[1] for d in errors]),
+                                  np.stack([p.covariance[3:, 3:] for p, _ in posed]))
+    return Summary(len(with_gt), len(posed), float(np.median(t_err)),
+                   float(np.median(r_err)), within, pos_cov, rot_cov)

@@ -1,0 +1,197 @@
+"""Relocalizer: one RGB image and its K in, the camera-to-world pose out.
+
+This is the whole runtime API; the ROS node and the offline tools are thin adapters on it.
+It owns resizing the image to the network input and scaling K accordingly: callers pass the
+image at whatever size the camera gives, with that image's own K.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+
+from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
+from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from structpose_ros.model.network import STRIDE, StructPoseNet, align
+
+_LOG = logging.getLogger("structpose_ros")
+
+#: Residual scale (metres) of the quality figure: a weighted RMS residual of this size
+#: multiplies quality by exp(-1).
+QUALITY_RESIDUAL_SCALE_M = 0.10
+
+
+class InputError(ValueError):
+    """An image or K that ``predict`` cannot use; the message names the field and value."""
+
+
+@dataclass
+class Prediction:
+    """Result of :meth:`Relocalizer.predict` for one image.
+
+    Grids are on the network's 1/8 output grid (h x w cells); ``K_output`` is that grid's
+    intrinsics, so a cell (c, r) is the ray through output pixel (c, r).
+    """
+
+    pose_cam_to_world: np.ndarray  #: (4, 4) float64, metres; NaN when not ``ok``
+    ok: bool                   #: False when the alignment was degenerate (no pose)
+    quality: float             #: in [0, 1], higher is better; 0 when not ``ok`` (see predict)
+    depth_m: np.ndarray        #: (h, w) float32 predicted depth, camera z, metres
+    scene_coords: np.ndarray   #: (h, w, 3) float32 predicted world points, metres
+    cam_coords: np.ndarray     #: (h, w, 3) float32 camera-frame points, metres
+    weights: np.ndarray        #: (h, w) float32 correspondence weights in [0, 1]
+    endpoint_error_m: np.ndarray  #: (h, w) float32 |R p + t - s|, metres; NaN when not ok
+    residual_rms_m: float      #: weighted RMS of the endpoint error, metres
+    K_output: np.ndarray       #: (3, 3) intrinsics of the output grid
+    K_input: np.ndarray        #: (3, 3) intrinsics of the resized network input
+
+
+def select_device(device: str = "auto", log: Callable[[str], None] | None = None
+                  ) -> torch.device:
+    """``auto`` (CUDA if available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``; logs the choice."""
+    log = log or _LOG.info
+    spec = device.strip().lower()
+    if spec == "auto":
+        chosen = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    elif spec == "cpu":
+        chosen = torch.device("cpu")
+    elif spec == "cuda" or spec.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} requested but CUDA is not available "
+                             f"(torch {torch.__version__}); use 'cpu' or 'auto'")
+        chosen = torch.device(spec)
+        index = chosen.index or 0
+        if index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: only {torch.cuda.device_count()} CUDA "
+                             "device(s) present")
+    else:
+        raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    name = torch.cuda.get_device_name(chosen) if chosen.type == "cuda" else "CPU"
+    log(f"structpose_ros: running on {chosen} ({name}, {torch.get_num_threads()} threads)"
+        if chosen.type == "cpu" else f"structpose_ros: running on {chosen} ({name})")
+    return chosen
+
+
+def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
+    """``K`` as a float64 3x3 pinhole matrix, or :class:`InputError` naming what is wrong."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise InputError(f"{name} must be 3x3, got shape {K.shape}")
+    bad = np.flatnonzero(~np.isfinite(K))
+    if bad.size:
+        raise InputError(f"{name} has non-finite value {K.flat[bad[0]]} at index {bad[0]}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise InputError(f"{name} focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        raise InputError(f"{name} is not a pinhole matrix (last row {K[2].tolist()}, "
+                         f"K[1,0]={K[1, 0]})")
+    return K
+
+
+class Relocalizer:
+    """Loads a checkpoint and regresses camera poses from RGB images.
+
+    Args:
+        checkpoint: path of a checkpoint file, or an already loaded :class:`Checkpoint`.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (see :func:`select_device`).
+        channels_last: run the network in channels-last memory format (the faster CPU path
+            measured by ``structpose bench latency``; results are deterministic either way).
+        log: callable taking one message string (defaults to the ``structpose_ros`` logger).
+    """
+
+    def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "auto",
+                 channels_last: bool = True, log: Callable[[str], None] | None = None) -> None:
+        self.checkpoint = (checkpoint if isinstance(checkpoint, Checkpoint)
+                           else load_checkpoint(checkpoint))
+        self.device = select_device(device, log)
+        self.channels_last = channels_last
+        self.net: StructPoseNet = self.checkpoint.build_network().to(self.device)
+        if channels_last:
+            self.net = self.net.to(memory_format=torch.channels_last)
+        self.config = self.checkpoint.model_config
+        self.camera = self.checkpoint.camera
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(width, height) of the network input in pixels."""
+        return self.config.input_size
+
+    def prepare(self, rgb: np.ndarray, K: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+        """Validate, resize to the network input and scale K: (image tensor, K_input)."""
+        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 \
+                or rgb.shape[2] != 3:
+            desc = (f"{rgb.dtype} array of shape {rgb.shape}" if isinstance(rgb, np.ndarray)
+                    else type(rgb).__name__)
+            raise InputError(f"image must be an HxWx3 uint8 RGB array, got {desc}")
+        h, w = rgb.shape[:2]
+        if h < 8 or w < 8:
+            raise InputError(f"image too small: {w}x{h} pixels")
+        K = check_intrinsics(K)
+        size = self.input_size
+        if (w, h) != size:
+            shrink = w > size[0] or h > size[1]
+            rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink
+                             else cv2.INTER_LINEAR)
+        K_input = resize_intrinsics(K, (w, h), size)
+        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255
+        return image, K_input
+
+    @torch.inference_mode()
+    def predict(self, rgb: np.ndarray, K: np.ndarray, uniform_weights: bool = False
+                ) -> Prediction:
+        """Pose of the camera that took ``rgb``.
+
+        Args:
+            rgb: (H, W, 3) uint8 RGB image at any size.
+            K: (3, 3) intrinsics of ``rgb`` at its own size (pixels).
+            uniform_weights: align with all weights 1 (the no-weighting ablation).
+
+        The quality figure is ``q = mean(w) * exp(-r / 0.10 m)``, where ``mean(w)`` is the
+        mean correspondence weight over all output cells (the share of the image the
+        weighting CNN trusts) and ``r = sqrt(sum w_i e_i^2 / sum w_i)`` is the weighted RMS
+        of the post-alignment endpoint errors ``e_i = |R p_i + t - s_i|`` (how well the
+        trusted points agree with the pose). Both factors lie in [0, 1], so q does; q is 0
+        when the alignment is degenerate.
+
+        Raises:
+            InputError: the image or K is unusable (wrong dtype/shape, non-finite K, ...).
+        """
+        image, K_input = self.prepare(rgb, K)
+        image = image.to(self.device)
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        K_t = torch.from_numpy(K_input).float()[None].to(self.device)
+        out = self.net.network(image, K_t)
+        R, t, ok = align(out, uniform_weights)
+        ok_b = bool(ok[0])
+        pose = np.full((4, 4), np.nan)
+        pose[3] = [0.0, 0.0, 0.0, 1.0]
+        if ok_b:
+            pose[:3, :3] = R[0].cpu().numpy()
+            pose[:3, 3] = t[0].cpu().numpy()
+        cam = out.cam_coords[0].permute(1, 2, 0).double().cpu().numpy()
+        scene = out.scene_coords[0].permute(1, 2, 0).double().cpu().numpy()
+        weights = out.weights[0, 0].double().cpu().numpy()
+        if uniform_weights:
+            weights = np.ones_like(weights)
+        err = np.linalg.norm(cam @ pose[:3, :3].T + pose[:3, 3] - scene, axis=-1)
+        quality, rms = 0.0, float("nan")
+        if ok_b and weights.sum() > 0:
+            rms = float(np.sqrt(np.sum(weights * err ** 2) / np.sum(weights)))
+            quality = float(np.clip(weights.mean() * np.exp(-rms / QUALITY_RESIDUAL_SCALE_M),
+                                    0.0, 1.0))
+        return Prediction(
+            pose_cam_to_world=pose, ok=ok_b, quality=quality,
+            depth_m=out.depth[0, 0].float().cpu().numpy(),
+            scene_coords=scene.astype(np.float32), cam_coords=cam.astype(np.float32),
+            weights=weights.astype(np.float32), endpoint_error_m=err.astype(np.float32),
+            residual_rms_m=rms, K_output=output_intrinsics(K_input, STRIDE), K_input=K_input)
+
+
+__all__ = ["CheckpointError", "InputError", "Prediction", "Relocalizer", "select_device"]

@@ -1,0 +1,207 @@
+"""The node's rclpy-free machinery: newest-frame buffer, counters and per-reason throttling.
+
+Times are ``time.monotonic()`` seconds unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+
+T = TypeVar("T")
+
+
+class NewestFrameBuffer(Generic[T]):
+    """A one-slot hand-over from the subscription callback to the worker thread.
+
+    :meth:`put` never blocks: a frame still waiting is replaced (the newer frame wins) and
+    counted as dropped. :meth:`take` blocks until a frame is there or the buffer is closed.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: T | None = None
+        self._closed = False
+
+    def put(self, item: T) -> bool:
+        """Offer ``item``; True when it replaced an unprocessed one (a drop)."""
+        with self._cond:
+            replaced = self._item is not None
+            self._item = item
+            self._cond.notify()
+            return replaced
+
+    def take(self, timeout: float | None = None) -> T | None:
+        """The waiting frame (removing it), or None after ``timeout`` s or once closed."""
+        with self._cond:
+            if self._item is None and not self._closed:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+    def close(self) -> None:
+        """Wake the worker; later :meth:`take` calls return at once."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
+
+
+class ReasonThrottle:
+    """Lets a message of a given key through at most once per ``period`` seconds."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def allow(self, key: str, now: float | None = None) -> bool:
+        """Whether a message for ``key`` may be logged now (and, if so, note the time)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self.period:
+                return False
+            self._last[key] = now
+            return True
+
+
+@dataclass
+class WindowSummary:
+    """Count, mean, percentiles and max of a window of values (NaN when empty)."""
+
+    n: int
+    mean: float
+    p50: float
+    p90: float
+    p95: float
+    p99: float
+    max: float
+
+    @classmethod
+    def of(cls, values: Iterable[float]) -> WindowSummary:
+        """Summary of a sequence of numbers."""
+        v = np.asarray(list(values), dtype=np.float64)
+        if v.size == 0:
+            return cls(0, *([float("nan")] * 6))
+        p50, p90, p95, p99 = (float(x) for x in np.percentile(v, [50, 90, 95, 99]))
+        return cls(int(v.size), float(v.mean()), p50, p90, p95, p99, float(v.max()))
+
+    def as_dict(self) -> dict[str, float]:
+        """The fields as a plain dict (for JSON)."""
+        return asdict(self)
+
+
+class NodeStats:
+    """Thread-safe counters and latency windows of the relocalize node.
+
+    ``received``: Image messages that arrived; ``rejected[reason]``: refused frames;
+    ``dropped``: valid frames replaced before the worker took them; ``processed``: frames
+    the model ran on; ``published``: poses published; ``low_quality``: processed frames
+    below ``min_quality``. Latencies in milliseconds: ``processing`` from an image's arrival
+    to its pose being published, ``model`` the :meth:`Relocalizer.predict` call alone, and
+    per-stage times of the node's own work (:meth:`add_stage_time`).
+    """
+
+    def __init__(self, window: int = 200, rate_window_s: float = 5.0) -> None:
+        self._lock = threading.Lock()
+        self.received = 0
+        self.processed = 0
+        self.published = 0
+        self.low_quality = 0
+        self.dropped = 0
+        self.rejected: Counter[str] = Counter()
+        self.processing_ms: deque[float] = deque(maxlen=window)
+        self.model_ms: deque[float] = deque(maxlen=window)
+        self._window = window
+        self.stage_ms: dict[str, deque[float]] = {}
+        self._arrivals: deque[float] = deque()
+        self._rate_window = rate_window_s
+        self.last_quality = float("nan")
+
+    def count_received(self, now: float | None = None) -> None:
+        """One Image message arrived."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            self.received += 1
+            self._arrivals.append(now)
+            while self._arrivals and now - self._arrivals[0] > self._rate_window:
+                self._arrivals.popleft()
+
+    def count_rejected(self, reason: str) -> None:
+        """One frame refused for ``reason``."""
+        with self._lock:
+            self.rejected[reason] += 1
+
+    def count_dropped(self) -> None:
+        """One valid frame replaced by a newer one before processing."""
+        with self._lock:
+            self.dropped += 1
+
+    def count_processed(self, model_ms: float, quality: float) -> None:
+        """The model ran on a frame."""
+        with self._lock:
+            self.processed += 1
+            self.model_ms.append(model_ms)
+            self.last_quality = quality
+
+    def count_published(self, processing_ms: float) -> None:
+        """A pose was published ``processing_ms`` after its image arrived."""
+        with self._lock:
+            self.published += 1
+            self.processing_ms.append(processing_ms)
+
+    def add_stage_time(self, stage: str, ms: float) -> None:
+        """Time (ms) one frame spent in a named stage (reported as ``stage_<name>_ms``)."""
+        with self._lock:
+            self.stage_ms.setdefault(stage, deque(maxlen=self._window)).append(ms)
+
+    def count_low_quality(self) -> None:
+        """A processed frame scored below min_quality."""
+        with self._lock:
+            self.low_quality += 1
+
+    def input_rate_hz(self, now: float | None = None) -> float:
+        """Image arrivals per second over the last ``rate_window_s`` seconds."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            recent = [t for t in self._arrivals if now - t <= self._rate_window]
+        if len(recent) < 2:
+            return 0.0
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9)
+
+    def key_values(self, reasons: Any) -> dict[str, str]:
+        """Everything as strings for a DiagnosticStatus, ``rejected_<reason>`` for each reason."""
+        rate = self.input_rate_hz()
+        with self._lock:
+            proc = WindowSummary.of(self.processing_ms)
+            model = WindowSummary.of(self.model_ms)
+            out = {
+                "input_rate_hz": f"{rate:.2f}",
+                "frames_received": str(self.received),
+                "frames_processed": str(self.processed),
+                "poses_published": str(self.published),
+                "frames_dropped": str(self.dropped),
+                "frames_low_quality": str(self.low_quality),
+                "frames_rejected": str(sum(self.rejected.values())),
+                "last_quality": f"{self.last_quality:.4f}",
+                "processing_latency_ms_mean": f"{proc.mean:.2f}",
+                "processing_latency_ms_p95": f"{proc.p95:.2f}",
+                "processing_latency_ms_max": f"{proc.max:.2f}",
+                "model_latency_ms_mean": f"{model.mean:.2f}",
+            }
+            for stage, values in self.stage_ms.items():
+                out[f"stage_{stage}_ms_mean"] = f"{WindowSummary.of(values).mean:.2f}"
+            for reason in reasons:
+                out[f"rejected_{reason}"] = str(self.rejected[reason])
+        return out

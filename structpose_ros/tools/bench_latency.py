@@ -1,0 +1,42 @@
+"""``structpose bench latency``: per-stage inference latency.
+
+The measurement itself is :mod:`structpose_ros.bench.latency`.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from structpose_ros.bench.latency import SIZES, LatencyOptions
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r} is not WIDTHxHEIGHT") from None
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``structpose bench latency``."""
+    parser.add_argument("--repeats", type=int, default=10, help="timed runs per size and path")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed runs first")
+    parser.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES),
+                        help="comma-separated WIDTHxHEIGHT list (default: %(default)s)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads (default: all cores)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Time and print the table."""
+    from structpose_ros.bench import latency
+
+    try:
+        sizes = tuple(_size(s) for s in args.sizes.split(","))
+    except argparse.ArgumentTypeError as err:
+        print(f"structpose bench latency: {err}")
+        return 2
+    return latency.run(LatencyOptions(args.repeats, args.warmup, sizes, args.device,
+                                      args.threads))

@@ -1,0 +1,83 @@
+"""The ``structpose`` command line: one executable, one subcommand per job.
+
+Each subcommand lives in its own module of :mod:`structpose_ros.tools` exposing
+``add_arguments(parser)`` and ``run(args) -> int``; modules are imported only when their
+subcommand runs, so ``structpose --help`` stays fast (no torch import), and the process
+environment is prepared before any of them loads torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from structpose_ros.core.environment import prepare_process
+
+#: name -> (module, one-line help). Nested commands ("bench latency") use a space.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "make-scene": ("structpose_ros.tools.make_scene",
+                   "write a synthetic scene in the 7-Scenes layout"),
+    "convert": ("structpose_ros.tools.convert",
+                "convert a 7-Scenes-layout scene into one MCAP bag per sequence"),
+    "bench latency": ("structpose_ros.tools.bench_latency",
+                      "per-stage inference latency, eager vs optimised"),
+    "play": ("structpose_ros.tools.play", "publish a bag's topics over ROS with recorded timing"),
+    "record": ("structpose_ros.tools.record", "record ROS topics into an MCAP bag"),
+    "replay": ("structpose_ros.tools.replay",
+               "run a checkpoint over a bag offline; write poses, debug images, ground truth"),
+    "calibrate": ("structpose_ros.tools.calibrate",
+                  "fit the published covariance's scale on held-out bags"),
+    "demo": ("structpose_ros.tools.demo",
+             "synthetic scene -> bags -> training -> node over DDS -> error table"),
+    "bench node": ("structpose_ros.tools.bench_node",
+                   "end-to-end latency, drops and memory of the relocalize node"),
+    "train": ("structpose_ros.tools.train",
+              "train a model on a scene folder or bag (geometry, then pose stage)"),
+    "evaluate": ("structpose_ros.tools.evaluate",
+                 "pose / depth accuracy and failure awareness of a checkpoint"),
+    "bench accuracy": ("structpose_ros.tools.bench_accuracy",
+                       "structpose vs PoseNet, PnP-RANSAC, ablations on a synthetic scene"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    lines = [f"  {name:<18} {text}" for name, (_, text) in COMMANDS.items()]
+    parser = argparse.ArgumentParser(
+        prog="structpose",
+        description="structpose_ros tools: scenes, bags, training, evaluation, benchmarks.",
+        epilog=("commands:\n" + "\n".join(lines)
+                + "\n\nrun 'structpose COMMAND --help' for its options"),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", nargs="?", help="one of the commands below")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``structpose`` executable (prepares the process before any torch)."""
+    prepare_process()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0
+    name = argv[0]
+    if len(argv) > 1 and f"{argv[0]} {argv[1]}" in COMMANDS:
+        name = f"{argv[0]} {argv[1]}"
+    if name not in COMMANDS:
+        subs = [c for c in COMMANDS if c.startswith(name + " ")]
+        if subs:
+            parser.exit(2, f"structpose {name}: needs one of: "
+                           f"{', '.join(c.split(' ', 1)[1] for c in subs)}\n")
+        parser.exit(2, f"structpose: unknown command {name!r}; see 'structpose --help'\n")
+    module_name, text = COMMANDS[name]
+    rest = argv[len(name.split(" ")):]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f"structpose {name}", description=text)
+    module.add_arguments(sub)
+    args = sub.parse_args(rest)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""Command-line options shared by several commands: frame sources and training configuration.
+
+Only the tools parse arguments; these turn flags into the config dataclasses of the layers
+below (:class:`~structpose_ros.training.sources.SourceConfig`,
+:class:`~structpose_ros.training.config.TrainConfig`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import fields
+from typing import Any
+
+from structpose_ros.bag.poses import BagSourceConfig
+from structpose_ros.training.config import (
+    PROFILES,
+    ConfigError,
+    TrainConfig,
+    build_config,
+    load_yaml,
+)
+from structpose_ros.training.sources import SourceConfig
+
+
+def add_source_arguments(parser: argparse.ArgumentParser, split_default: str = "train"
+                         ) -> None:
+    """Flags choosing frames of a scene folder or bag (shared by train and evaluate)."""
+    d = BagSourceConfig()
+    group = parser.add_argument_group("frames (scene folder or bag)")
+    group.add_argument("--split", choices=("train", "test", "all"), default=split_default,
+                       help=f"scene folders: which split's sequences (default {split_default})")
+    group.add_argument("--frame-step", type=int, default=1, help="use every n-th frame")
+    group.add_argument("--max-frames", type=int, default=0, help="at most this many frames")
+    group.add_argument("--image-topic", default=d.image_topic, help="bags: colour image topic")
+    group.add_argument("--camera-info-topic", default=d.camera_info_topic,
+                       help="bags: CameraInfo topic of the colour image")
+    group.add_argument("--depth-topic", default=d.depth_topic,
+                       help="bags: depth registered to the colour image ('' for none)")
+    group.add_argument("--pose-topic", default=d.pose_topic,
+                       help="bags: camera pose topic (PoseStamped, PoseWithCovarianceStamped or "
+                            "Odometry), unless --tf-world-frame is given")
+    group.add_argument("--tf-world-frame", default="",
+                       help="bags: take the camera pose from /tf + /tf_static relative to this "
+                            "frame (e.g. map)")
+    group.add_argument("--tf-camera-frame", default="",
+                       help="bags: camera frame for the tf lookup (default: the image frame_id)")
+    group.add_argument("--max-pose-gap-s", type=float, default=d.max_pose_gap_s,
+                       help="bags: longest gap between pose samples to interpolate across")
+
+
+def source_config_from_args(args: argparse.Namespace) -> SourceConfig:
+    """The :class:`SourceConfig` of the flags of :func:`add_source_arguments`."""
+    bag = BagSourceConfig(image_topic=args.image_topic, camera_info_topic=args.camera_info_topic,
+                          depth_topic=args.depth_topic, pose_topic=args.pose_topic,
+                          tf_world_frame=args.tf_world_frame,
+                          tf_camera_frame=args.tf_camera_frame,
+                          max_pose_gap_s=args.max_pose_gap_s)
+    return SourceConfig(split=args.split, frame_step=args.frame_step,
+                        max_frames=args.max_frames, bag=bag)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--profile``, ``--config`` and one flag per :class:`TrainConfig` field (default: unset)."""
+    group = parser.add_argument_group("training configuration (profile < --config file < flags)")
+    group.add_argument("--profile", default=None, choices=sorted(PROFILES),
+                       help="base profile (default: paper, or the --config file's `profile`)")
+    group.add_argument("--config", default=None, metavar="YAML",
+                       help="YAML file of training config fields")
+    for f in fields(TrainConfig):
+        kind = type(f.default)
+        dest = f"cfg_{f.name}"
+        if kind is bool:
+            group.add_argument(_flag(f.name), dest=dest, default=None,
+                               action=argparse.BooleanOptionalAction,
+                               help=f"(default {f.default})")
+        else:
+            metavar = "FILE" if f.name == "backbone_weights" else kind.__name__.upper()
+            group.add_argument(_flag(f.name), dest=dest, default=None, type=kind,
+                               metavar=metavar, help=f"(default {f.default!r})")
+
+
+def flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The field values given explicitly on the command line."""
+    out = {}
+    for f in fields(TrainConfig):
+        value = getattr(args, f"cfg_{f.name}", None)
+        if value is not None:
+            out[f.name] = value
+    return out
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The configuration the flags of :func:`add_config_arguments` describe."""
+    name = args.profile
+    if name is None and args.config is None:
+        name = "paper"
+    if args.config is not None and name is not None:
+        data = load_yaml(args.config)
+        if "profile" in data and data["profile"] != name:
+            raise ConfigError(f"--profile {name} contradicts {args.config}: profile "
+                              f"{data['profile']}")
+    return build_config(name or "paper", args.config, flag_overrides(args))

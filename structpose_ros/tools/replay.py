@@ -1,0 +1,153 @@
+"""``structpose replay CHECKPOINT BAG OUT.mcap``: the node's work offline, into a bag.
+
+Runs :func:`~structpose_ros.evaluation.replay.run_frames` over every frame of a bag and writes
+what the node would publish for it, plus the ground truth, into ``OUT.mcap``:
+
+=====================================  ===========================================
+``/relocalize/pose``                   PoseStamped, camera optical frame in ``map_frame``
+``/relocalize/pose_with_covariance``   PoseWithCovarianceStamped of the base (camera)
+``/relocalize/debug/{depth,weights,endpoint_error}``  bgr8 debug images (unless --no-debug)
+``/ground_truth/pose``                 PoseStamped, the bag's camera pose, mapped to the map
+=====================================  ===========================================
+
+Then it prints the evaluation summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from structpose_ros.bag.writer import BagWriter
+from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
+from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.evaluation.replay import FrameResult, run_frames, summarise
+from structpose_ros.msgs import topics as tp
+from structpose_ros.msgs.builders import (
+    image_message,
+    pose_stamped,
+    pose_with_covariance_stamped,
+)
+from structpose_ros.msgs.debug_images import debug_images
+from structpose_ros.node.config import NodeConfig
+
+#: Output topic prefix, as the node's private namespace when it runs as /relocalize.
+PREFIX = f"/{tp.NODE_NAME}"
+
+
+def write_result(writer: BagWriter, result: FrameResult, config: NodeConfig,
+                 frames: RobotFrames, debug: bool) -> None:
+    """Write one frame's outputs (and its ground truth) into an output bag."""
+    stamp = result.stamp_ns
+    pose = result.decision.pose
+    if pose is not None:
+        writer.write(f"{PREFIX}/{tp.POSE_OUTPUT}",
+                     pose_stamped(pose.camera_in_map, stamp, config.map_frame), stamp)
+        writer.write(f"{PREFIX}/{tp.POSE_WITH_COVARIANCE_OUTPUT}", pose_with_covariance_stamped(
+            pose.base_in_map, pose.covariance, stamp, config.map_frame), stamp)
+    if debug and result.prediction is not None:
+        for name, img in debug_images(result.prediction, config.debug_max_depth).items():
+            writer.write(f"{PREFIX}/debug/{name}",
+                         image_message(img, "bgr8", stamp, result.frame_id), stamp)
+    if result.gt is not None:
+        writer.write(tp.GROUND_TRUTH_POSE_TOPIC, pose_stamped(frames.camera_in_map(result.gt),
+                                                              stamp, config.map_frame), stamp)
+
+
+def open_output(path: Path, debug: bool) -> BagWriter:
+    """A bag writer with the replay's topics registered."""
+    writer = BagWriter(path)
+    writer.add_topic(f"{PREFIX}/{tp.POSE_OUTPUT}", "geometry_msgs/msg/PoseStamped")
+    writer.add_topic(f"{PREFIX}/{tp.POSE_WITH_COVARIANCE_OUTPUT}",
+                     "geometry_msgs/msg/PoseWithCovarianceStamped")
+    if debug:
+        for name in tp.DEBUG_OUTPUTS:
+            writer.add_topic(f"{PREFIX}/debug/{name}", "sensor_msgs/msg/Image")
+    writer.add_topic(tp.GROUND_TRUTH_POSE_TOPIC, "geometry_msgs/msg/PoseStamped")
+    return writer
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``structpose replay`` (frame and covariance options as the node's params)."""
+    parser.add_argument("checkpoint", type=Path, help="checkpoint from 'structpose train'")
+    parser.add_argument("bag", type=Path, help="input bag (image, camera_info, ground truth)")
+    parser.add_argument("out", type=Path, help="output MCAP file")
+    parser.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N")
+    parser.add_argument("--min-quality", type=float, default=DEFAULT_MIN_QUALITY,
+                        help=f"as the node's min_quality (default {DEFAULT_MIN_QUALITY})")
+    parser.add_argument("--position-covariance-scale", type=float, default=0.0,
+                        help="as the node's parameter (0: checkpoint's, else default)")
+    parser.add_argument("--rotation-covariance-scale", type=float, default=0.0,
+                        help="as the node's parameter (0: checkpoint's, else default)")
+    parser.add_argument("--scene-to-map", type=float, nargs=7, default=None,
+                        metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
+    parser.add_argument("--camera-to-base", type=float, nargs=7, default=None,
+                        metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
+    parser.add_argument("--map-frame", default="map")
+    parser.add_argument("--rectify", action="store_true",
+                        help="undistort frames with non-zero distortion (else skipped)")
+    parser.add_argument("--image-topic", default=tp.IMAGE_TOPIC)
+    parser.add_argument("--camera-info-topic", default=tp.CAMERA_INFO_TOPIC)
+    parser.add_argument("--no-debug", action="store_true", help="do not write debug images")
+
+
+def config_from_args(args: argparse.Namespace) -> NodeConfig:
+    """The node config equivalent of the replay options."""
+    values: dict[str, Any] = {"model_path": str(args.checkpoint), "device": args.device,
+                              "min_quality": args.min_quality, "map_frame": args.map_frame,
+                              "position_covariance_scale": args.position_covariance_scale,
+                              "rotation_covariance_scale": args.rotation_covariance_scale,
+                              "rectify": args.rectify}
+    if args.scene_to_map:
+        values["scene_to_map"] = args.scene_to_map
+    if args.camera_to_base:
+        values["camera_to_base"] = args.camera_to_base
+    return NodeConfig.from_parameters(values)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Replay, write OUT.mcap, print the summary; 1 for unusable input."""
+    from tqdm import tqdm
+
+    from structpose_ros.bag.reader import BagError
+    from structpose_ros.core.covariance import resolve_covariance_scale
+    from structpose_ros.model.checkpoint import CheckpointError
+    from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.msgs.topics import FrameTopics
+    from structpose_ros.node.config import ConfigError
+
+    try:
+        config = config_from_args(args)
+        frames = config.frames()
+        relocalizer = Relocalizer(config.model_path, config.device)
+    except (ConfigError, CheckpointError, ValueError) as err:
+        print(f"structpose replay: {err}", file=sys.stderr)
+        return 1
+    scale, source = resolve_covariance_scale(config.position_covariance_scale,
+                                             config.rotation_covariance_scale,
+                                             relocalizer.checkpoint.extra)
+    print(f"covariance scales: {source}", file=sys.stderr)
+    topics = FrameTopics(image=args.image_topic, camera_info=args.camera_info_topic)
+    debug = not args.no_debug
+    results = []
+    writer = open_output(args.out, debug)
+    try:
+        for result in tqdm(run_frames(relocalizer, args.bag, frames, scale, config.min_quality,
+                                      topics, config.rectify),
+                           desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
+            write_result(writer, result, config, frames, debug)
+            result.prediction = None  # keep memory flat: the summary needs poses only
+            results.append(result)
+    except BagError as err:
+        writer.abort()
+        print(f"structpose replay: {err}", file=sys.stderr)
+        return 1
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    print(f"wrote {args.out}")
+    print(summarise(results, frames).table())
+    return 0

@@ -1,0 +1,96 @@
+"""``structpose train SCENE_OR_BAG OUT_DIR``: train a structpose model (both stages).
+
+Examples::
+
+    structpose train scenes/kitchen runs/kitchen --profile cpu
+    structpose train robot_site.mcap runs/site --profile cpu --tf-world-frame map
+    structpose train scenes/kitchen runs/kitchen --resume
+    structpose train scenes/kitchen runs/ablation --profile cpu --mask-loss
+    structpose train --write-profiles config/train_profiles.yaml
+
+``SCENE_OR_BAG`` is a 7-Scenes-layout scene folder (``--split`` sequences, default train),
+an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources`).
+Configuration: ``--profile`` (paper, cpu, demo), then ``--config FILE.yaml``, then one flag
+per field (``structpose train --help`` lists them with their defaults).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from structpose_ros.tools.options import (
+    add_config_arguments,
+    add_source_arguments,
+    config_from_args,
+    flag_overrides,
+    source_config_from_args,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``structpose train``."""
+    parser.add_argument("source", nargs="?", type=Path, metavar="SCENE_OR_BAG",
+                        help="scene folder (7-Scenes layout), .mcap bag or folder of bags")
+    parser.add_argument("out_dir", nargs="?", type=Path, metavar="OUT_DIR",
+                        help="folder for checkpoints, logs and model.pt")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in OUT_DIR from its newest epoch checkpoint "
+                             "(with no config flags: with the run's own config.yaml)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--write-profiles", type=Path, metavar="YAML",
+                        help="write every profile's values to YAML and exit")
+    add_source_arguments(parser, "train")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train; returns the exit status."""
+    from structpose_ros.training import config as tc
+
+    if args.write_profiles is not None:
+        args.write_profiles.parent.mkdir(parents=True, exist_ok=True)
+        args.write_profiles.write_text(tc.profiles_yaml())
+        print(f"wrote {args.write_profiles}")
+        return 0
+    if args.source is None or args.out_dir is None:
+        print("structpose train: SCENE_OR_BAG and OUT_DIR are required", file=sys.stderr)
+        return 2
+    from structpose_ros.bag.reader import BagError
+    from structpose_ros.datasets.sevenscenes import DatasetError
+    from structpose_ros.model.checkpoint import CheckpointError
+    from structpose_ros.model.relocalizer import select_device
+    from structpose_ros.training.dataset import TrainingData
+    from structpose_ros.training.sources import FrameSource, SourceError
+    from structpose_ros.training.trainer import Trainer, TrainingError
+
+    try:
+        saved = args.out_dir / "config.yaml"
+        explicit = args.profile is not None or args.config is not None or flag_overrides(args)
+        if args.resume and not explicit and saved.is_file():
+            config = tc.build_config("paper", saved)
+        else:
+            config = config_from_args(args)
+        device = select_device(args.device, log=print)
+        source = FrameSource(args.source, source_config_from_args(args))
+        print(f"structpose train: {source.describe()}")
+        print("configuration:\n" + config.describe())
+        data = TrainingData(source, config.input_size, cache=config.cache_frames,
+                            progress=not args.no_progress)
+        print(f"{len(data)} training frames; scene mean {list(data.stats.scene_mean)} m, "
+              f"mean depth {data.stats.mean_depth:.3f} m; K at input size "
+              f"{np.round(np.asarray(data.K_input), 3).tolist()}")
+        trainer = Trainer(config, data, args.out_dir, device, progress=not args.no_progress,
+                          provenance={"source": str(args.source), "frames": source.describe()})
+        result = trainer.run(resume=args.resume)
+    except (tc.ConfigError, SourceError, DatasetError, BagError, TrainingError,
+            CheckpointError, ValueError) as err:
+        print(f"structpose train: {err}", file=sys.stderr)
+        return 1
+    print(f"done: {result.epochs} epochs per stage, {result.seconds} s per stage; "
+          f"model {result.model_path}")
+    return 0
