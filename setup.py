@@ -35,7 +35,8 @@ setup(
         # Test-only tools, among them independent checkers of the bags we write.
         # colcon + ament_package build the package in a temporary workspace in a test.
         "test": ["pytest>=7", "ruff>=0.5", "rosbags>=0.10", "pymcap-cli>=0.30",
-                 "colcon-common-extensions>=0.3", "ros-jazzy-ament-package"],
+                 "colcon-common-extensions>=0.3", "ros-jazzy-ament-package",
+                 "mypy>=1.10", "import-linter>=2.0"],
     },
     zip_safe=True,
     maintainer="structpose_ros developers",
