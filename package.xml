@@ -22,8 +22,8 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
-  <!-- Python libraries; mcap and mcap-ros2-support have no rosdep key and come from pip
-       (setup.py install_requires). -->
+  <!-- Python libraries; mcap, mcap-ros2-support and rosbags have no rosdep key and come
+       from pip (setup.py install_requires). -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-torch</exec_depend>

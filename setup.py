@@ -25,6 +25,7 @@ setup(
         "torchvision>=0.16",
         "mcap>=1.1",
         "mcap-ros2-support>=0.5",
+        "rosbags>=0.10",
         "tqdm>=4.60",
         "matplotlib>=3.5",
         "pyyaml>=5.4",
@@ -34,7 +35,7 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # Test-only tools, among them independent checkers of the bags we write.
         # colcon + ament_package build the package in a temporary workspace in a test.
-        "test": ["pytest>=7", "ruff>=0.5", "rosbags>=0.10", "pymcap-cli>=0.30",
+        "test": ["pytest>=7", "ruff>=0.5", "pymcap-cli>=0.30",
                  "colcon-common-extensions>=0.3", "ros-jazzy-ament-package",
                  "mypy>=1.10", "import-linter>=2.0"],
     },

@@ -22,6 +22,10 @@
     # (rclpy qos_profile_sensor_data; what most camera drivers offer); reliable = reliable, keep
     # last 10 (what rosbag2's player and structpose play offer). (read-only)
     qos: sensor_data
+    # How images arrive: raw = sensor_msgs/Image on image; compressed =
+    # sensor_msgs/CompressedImage (jpeg or png) on <image>/compressed, the name image_transport
+    # gives it (remap image, not image/compressed). (read-only)
+    image_transport: raw
     # Frames whose quality (in [0, 1], mean weight x exp(-weighted RMS residual / 0.1 m)) lies
     # below this publish no pose; they are counted as low_quality.
     min_quality: 0.1

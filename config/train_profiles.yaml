@@ -32,6 +32,8 @@ paper:
   shift_max_px: 0
   shift_stage2: true
   keep_checkpoints: 2
+  save_geometry_model: false
+  model_storage: float16
   cache_frames: true
   backbone_weights: ''
 cpu:
@@ -63,6 +65,8 @@ cpu:
   shift_max_px: 24
   shift_stage2: true
   keep_checkpoints: 2
+  save_geometry_model: false
+  model_storage: float16
   cache_frames: true
   backbone_weights: ''
 demo:
@@ -94,5 +98,7 @@ demo:
   shift_max_px: 24
   shift_stage2: true
   keep_checkpoints: 2
+  save_geometry_model: false
+  model_storage: float16
   cache_frames: true
   backbone_weights: ''

@@ -16,12 +16,12 @@ import yaml
 from mcap.reader import make_reader
 
 from structpose_ros.bag import schemas as ros_schemas
+from structpose_ros.bag.config import BagSourceConfig
+from structpose_ros.bag.frames import FrameReport, read_frames
 from structpose_ros.bag.reader import (
     BagError,
-    PairingStats,
     bag_files,
     iter_messages,
-    read_frames,
 )
 from structpose_ros.bag.writer import (
     DEFAULT_QOS,
@@ -99,27 +99,38 @@ def share_dirs() -> list[Path]:
     return [d for d in dirs if (d / "sensor_msgs" / "msg" / "Image.msg").is_file()]
 
 
-def test_schema_texts_equal_rosbag2_assembly_of_installed_msg_files() -> None:
+def test_typestore_types_hash_like_the_installed_jazzy_msg_files() -> None:
+    # rosbags' Jazzy typestore (where the writer's definitions come from) against the .msg
+    # files of the ROS packages installed here: same RIHS01 hash, so the same definitions
+    typesys = pytest.importorskip("rosbags.typesys")
     dirs = share_dirs()
     if not dirs:
         pytest.skip("no ROS share folder with sensor_msgs/msg/Image.msg "
                     "(AMENT_PREFIX_PATH, sys.prefix)")
-    local = [r for r in ROOTS if not r.startswith("tf2_msgs")
-             or any((d / "tf2_msgs").is_dir() for d in dirs)]
-    files = ros_schemas.msg_files_from_share(dirs, local)
-    for root in local:
-        assert ros_schemas.full_definition(root, files) == ros_schemas.schema_text(root), root
+    store = typesys.get_typestore(typesys.Stores.EMPTY)
+    for pkg in ("builtin_interfaces", "std_msgs", "geometry_msgs", "sensor_msgs", "nav_msgs",
+                "diagnostic_msgs", "rosgraph_msgs", "tf2_msgs"):
+        for d in dirs:
+            for msg in sorted((d / pkg / "msg").glob("*.msg")):
+                store.register(typesys.get_types_from_msg(msg.read_text(),
+                                                          f"{pkg}/msg/{msg.stem}"))
+    roots = [r for r in ROOTS if r in store.fielddefs]
+    assert len(roots) >= len(ROOTS) - 1  # tf2_msgs is not among the wheels
+    for root in roots:
+        assert store.hash_rihs01(root) == ros_schemas.type_hash(root), root
 
 
 def test_schema_text_has_each_dependency_once_after_the_root_text() -> None:
     text = ros_schemas.schema_text("sensor_msgs/msg/CameraInfo")
     blocks = text.split("\n" + "=" * 80 + "\n")
     assert "uint32 height" in blocks[0] and not blocks[0].startswith("MSG:")
-    names = [b.split("\n", 1)[0] for b in blocks[1:]]
-    assert names == ["MSG: sensor_msgs/RegionOfInterest", "MSG: std_msgs/Header",
-                     "MSG: builtin_interfaces/Time"]
-    assert ros_schemas.msg_dependencies("Header header\nfloat64[9] k\n# Foo x\n", "std_msgs") \
-        == ["std_msgs/Header"]
+    names = sorted(b.split("\n", 1)[0] for b in blocks[1:])
+    assert names == ["MSG: builtin_interfaces/Time", "MSG: sensor_msgs/RegionOfInterest",
+                     "MSG: std_msgs/Header"]
+    assert ros_schemas.type_hash("sensor_msgs/msg/CameraInfo") == (
+        "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275")
+    with pytest.raises(ValueError, match="not a ROS 2 Jazzy message type"):
+        ros_schemas.schema_text("my_msgs/msg/Unknown")
 
 
 def test_schema_texts_parse_and_hash_like_rosbags_rihs01() -> None:
@@ -131,13 +142,14 @@ def test_schema_texts_parse_and_hash_like_rosbags_rihs01() -> None:
 
 
 def test_frames_round_trip_exactly(bag: Path, frames: list) -> None:
-    stats = PairingStats()
-    got = list(read_frames(bag, stats=stats))
+    report = FrameReport()
+    got = list(read_frames(bag, report=report))
     assert_frames_equal(got, frames)
-    assert (stats.frames, stats.messages, stats.unpaired_images) == (6, 24, 0)
+    assert (report.frames, report.images, report.messages, sum(report.dropped.values())) == (
+        6, 6, 18, 0)
+    assert "pose topic /ground_truth/pose (6 poses in 'map')" in report.poses
     f = got[0]
-    assert (f.frame_id, f.pose_frame_id, f.width, f.height) == (
-        "camera_color_optical_frame", "map", W, H)
+    assert (f.frame_id, f.width, f.height) == ("camera_color_optical_frame", W, H)
     assert f.distortion_model == "plumb_bob"
     np.testing.assert_array_equal(f.D, np.zeros(5))
 
@@ -269,7 +281,7 @@ def test_mcap_doctor_finds_no_errors(bag: Path, frames: list, tmp_path: Path) ->
 def _read_until_error(path: Path) -> tuple[list, str | None]:
     got: list = []
     try:
-        for frame in read_frames(path):
+        for frame in read_frames(path, need_pose=True):
             got.append(frame)  # noqa: PERF402 - keeps the frames read before the error
     except BagError as err:
         return got, str(err)
@@ -329,14 +341,16 @@ def test_pairing_waits_for_partners_and_counts_the_unpaired(tmp_path: Path) -> N
             w.write(topics.image, img(t), t)
         w.write(topics.image, img(T0 + 2 * DT), T0 + 2 * DT)  # no depth, no pose
         w.write(topics.depth, dep(T0 + 3 * DT), T0 + 3 * DT)  # no image
-    stats = PairingStats()
-    got = list(read_frames(path, topics, stats))
+    report = FrameReport()
+    got = list(read_frames(path, report=report))
     assert [f.stamp_ns for f in got] == [T0, T0 + DT]
-    assert (stats.frames, stats.unpaired_images, stats.unpaired_depth, stats.unpaired_poses) \
-        == (2, 2, 2, 1)
-    evicting = PairingStats()
-    assert len(list(read_frames(path, topics, evicting, max_pending=1))) == 2
-    assert evicting.unpaired_images == 2
+    # T0 - 1: no camera info yet; T0 + 2 DT: the nearest unused depth is DT > 20 ms away;
+    # unpaired depth: T0 - 1 (T0 had its own) and T0 + 3 DT
+    assert (report.frames, dict(report.dropped), report.unpaired_depth) == (
+        2, {"no_camera_info": 1, "no_depth": 1}, 2)
+    evicting = FrameReport()
+    assert len(list(read_frames(path, report=evicting, max_pending=1))) == 2
+    assert sum(evicting.dropped.values()) == 2
 
 
 def test_bag_without_depth_and_pose_topics_gives_frames_without_them(frames: list,
@@ -349,8 +363,8 @@ def test_bag_without_depth_and_pose_topics_gives_frames_without_them(frames: lis
 
 
 def test_bag_without_the_image_topic_is_refused_by_name(bag: Path) -> None:
-    with pytest.raises(BagError, match="no topic /cam/image"):
-        list(read_frames(bag, FrameTopics(image="/cam/image")))
+    with pytest.raises(BagError, match="no colour topic /cam/image .*use --image-topic"):
+        list(read_frames(bag, BagSourceConfig(image_topic="/cam/image")))
 
 
 def test_depth_in_another_frame_is_refused_as_unregistered(frames: list, tmp_path: Path) -> None:
@@ -364,7 +378,7 @@ def test_depth_in_another_frame_is_refused_as_unregistered(frames: list, tmp_pat
         w.write(topics.depth, numpy_to_image(depth_to_mm(depth), "16UC1", stamp=T0,
                                              frame_id="depth"), T0)
         w.write(topics.pose, mb.pose_stamped(pose, T0, "map"), T0)
-    with pytest.raises(BagError, match="depth Image.header.frame_id 'depth' is not the colour"):
+    with pytest.raises(BagError, match="depth header.frame_id 'depth' is not the colour"):
         list(read_frames(path))
 
 
@@ -420,7 +434,7 @@ def test_bag_written_by_rosbags_reads_with_other_encodings(frames: list, tmp_pat
             writer.write(conn, 7_000_000_009, store.serialize_cdr(msg, msg.__msgtype__))
     bag, = out.glob("*.mcap")
     assert bag_files(out) == [bag]  # the folder, via its metadata.yaml
-    frame, = read_frames(out, FrameTopics(pose=None))
+    frame, = read_frames(out, BagSourceConfig(pose_topic=""))
     assert (frame.stamp_ns, frame.frame_id, frame.pose_cam_to_world) == (7_000_000_009, "cam",
                                                                          None)
     np.testing.assert_array_equal(frame.rgb, rgb)

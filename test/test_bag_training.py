@@ -5,7 +5,8 @@ import pytest
 import torch
 from tiny_scene import TINY, write_scene_bag, write_tiny_scene
 
-from structpose_ros.bag.poses import BagSourceConfig, interpolate_pose, slerp
+from structpose_ros.bag.config import BagSourceConfig
+from structpose_ros.bag.poses import interpolate_pose, slerp
 from structpose_ros.bag.writer import BagWriter, add_frame_topics, write_frame
 from structpose_ros.core import geometry as g
 from structpose_ros.datasets.sevenscenes import SevenScenesScene
@@ -121,7 +122,7 @@ def test_tf_chain_poses_are_interpolated_to_the_image_stamps(scene, tmp_path):
     source = FrameSource(bag, SourceConfig(bag=BagSourceConfig(tf_world_frame="map")))
     frames = list(source)
     assert [f.stamp_ns for f in frames] == image_stamps[:-1]   # 1.5 s: beyond the last tf
-    assert source.bag_stats.without_pose == 1
+    assert source.report.dropped["no_pose"] == 1
     for f in frames:
         want = _base_pose((f.stamp_ns - T0) / 1e9) @ BASE_TO_CAMERA
         np.testing.assert_allclose(f.pose_cam_to_world, want, atol=1e-9)
@@ -146,7 +147,7 @@ def test_pose_topic_is_interpolated_and_gaps_are_refused(scene, tmp_path, kind):
     source = FrameSource(bag, SourceConfig(bag=BagSourceConfig(pose_topic="/odom")))
     frames = list(source)
     assert [f.stamp_ns for f in frames] == image_stamps[:2]
-    assert source.bag_stats.without_pose == 1
+    assert source.report.dropped["no_pose"] == 1
     for f in frames:
         want = _camera_pose((f.stamp_ns - T0) / 1e9)
         np.testing.assert_allclose(f.pose_cam_to_world, want, atol=1e-9)
@@ -161,7 +162,7 @@ def test_train_and_evaluate_commands_run_on_bags(scene, tmp_path):
     assert main(["train", str(train_bag), str(out), "--profile", "cpu", "--input-width", "64",
                  "--input-height", "48", "--batch-size", "3", "--stage1-epochs", "1",
                  "--stage2-epochs", "1", "--keep-checkpoints", "1", "--no-progress"]) == 0
-    assert (out / "model.pt").is_file() and (out / "geometry.pt").is_file()
+    assert (out / "model.pt").is_file() and not (out / "geometry.pt").exists()  # not asked
     assert main(["evaluate", str(out / "model.pt"), str(test_bag), "--out",
                  str(tmp_path / "eval"), "--no-progress"]) == 0
     rows = (tmp_path / "eval" / "frames.csv").read_text().splitlines()

@@ -60,7 +60,9 @@ def test_checkpoint_mismatches_are_clear_errors(tiny_checkpoint, tmp_path):
         "format_version 99": {"format_version": 99},
         r"input_size \[320, 240\] disagrees": {"input_size": [320, 240]},
         "unknown ModelConfig keys": {"model_config": {**raw["model_config"], "extra_layer": 3}},
-        "weights do not fit": {"model_config": {**raw["model_config"], "scene_channels": 64}},
+        r"state_dict does not fit model_config: scene_head.0.weight has shape \[256, 128, 3, "
+        r"3\], the model config needs \[64, 128, 3, 3\]":
+            {"model_config": {**raw["model_config"], "scene_channels": 64}},
         "mean_depth must be > 0": {"mean_depth": -1.0},
         "not a structpose_ros checkpoint": {"format": "something else"},
     }

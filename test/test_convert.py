@@ -15,7 +15,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from structpose_ros.bag.reader import PairingStats, read_frames
+from structpose_ros.bag.frames import FrameReport, read_frames
 from structpose_ros.bag.writer import depth_to_mm
 from structpose_ros.datasets.sevenscenes import (
     SevenScenesScene,
@@ -67,9 +67,9 @@ def assert_bag_matches_scene(bag: Path, scene: SevenScenesScene, seq: str, max_f
                              rate: float = 30.0, start_sec: float = DEFAULT_START_SEC) -> None:
     indices = [i for i, (s, _) in enumerate(scene.frames) if s == seq]
     indices = indices[:max_frames] if max_frames else indices
-    stats = PairingStats()
-    got = list(read_frames(bag, stats=stats))
-    assert len(got) == len(indices) == stats.frames and stats.unpaired_images == 0
+    report = FrameReport()
+    got = list(read_frames(bag, report=report))
+    assert len(got) == len(indices) == report.frames and not report.dropped
     for n, (frame, i) in enumerate(zip(got, indices)):
         want = scene[i]
         assert frame.stamp_ns == round(start_sec * 1e9) + round(n * 1e9 / rate)
@@ -78,7 +78,8 @@ def assert_bag_matches_scene(bag: Path, scene: SevenScenesScene, seq: str, max_f
         np.testing.assert_array_equal(np.isnan(frame.depth_m), np.isnan(want.depth_m))
         np.testing.assert_array_equal(depth_to_mm(frame.depth_m), depth_to_mm(want.depth_m))
         assert np.max(np.abs(frame.pose_cam_to_world - want.pose_cam_to_world)) < 1e-9
-        assert (frame.frame_id, frame.pose_frame_id) == ("camera_color_optical_frame", "map")
+        assert frame.frame_id == "camera_color_optical_frame"
+    assert "poses in 'map'" in report.poses
     counts, custom = summary_counts(bag)
     assert counts == dict.fromkeys(TOPICS, len(indices))
     assert custom["structpose_ros.frame_indices"] == ",".join(

@@ -20,7 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from structpose_ros.bag.reader import BagError, read_frames
+from structpose_ros.bag.config import BagSourceConfig
+from structpose_ros.bag.frames import read_frames
+from structpose_ros.bag.reader import BagError
 from structpose_ros.bag.writer import BagWriter, add_frame_topics
 from structpose_ros.core.camera import has_distortion
 from structpose_ros.core.covariance import DEFAULT_COVARIANCE_SCALE
@@ -30,7 +32,7 @@ from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.msgs.builders import camera_info, pose_stamped
 from structpose_ros.msgs.images import numpy_to_image
 from structpose_ros.msgs.topics import FrameTopics
-from structpose_ros.training.sources import FrameSource, SourceError
+from structpose_ros.training.sources import FrameSource, SourceConfig, SourceError
 
 K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
 T0 = 1_700_000_000 * 10**9
@@ -91,9 +93,9 @@ def test_bag_reading_refuses_the_camera_info_the_node_refuses(tmp_path, bad):
         info.d = [float("nan")] * 5
     bag = _bag_with_camera_info(tmp_path / f"{bad}.mcap", info)
     with pytest.raises(BagError, match="CameraInfo.(k|d)"):
-        list(read_frames(bag, FrameTopics(depth=None)))
+        list(read_frames(bag, BagSourceConfig(depth_topic='')))
     good = _bag_with_camera_info(tmp_path / "good.mcap", camera_info(K, 64, 48, T0, "cam"))
-    assert len(list(read_frames(good, FrameTopics(depth=None)))) == 1
+    assert len(list(read_frames(good, BagSourceConfig(depth_topic='')))) == 1
 
 
 def test_one_distortion_threshold_and_one_rectifier_for_training(tmp_path):
@@ -101,6 +103,6 @@ def test_one_distortion_threshold_and_one_rectifier_for_training(tmp_path):
     info = camera_info(K, 64, 48, T0, "cam", D=np.array([0.1, 0, 0, 0]),
                        distortion_model="kannala_brandt_unknown")
     bag = _bag_with_camera_info(tmp_path / "model.mcap", info)
-    source = FrameSource(bag, need_pose=True)
+    source = FrameSource(bag, SourceConfig(depth="optional"), need_pose=True)
     with pytest.raises(SourceError, match="'kannala_brandt_unknown' cannot be rectified"):
         list(source)

@@ -15,6 +15,7 @@ from structpose_ros.core.geometry import quaternion_to_rotation
 from structpose_ros.core.publish import decide
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
 from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.msgs.images import encode_compressed
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.node.relocalize import READY_TEXT, REJECT_REASONS
 from structpose_ros.testing.processes import NodeProcess, ros_args
@@ -319,3 +320,31 @@ def test_rectify_parameter_lets_distorted_frames_through_undistorted(node, reloc
         assert_pose_matches(pose.pose, expected.pose_cam_to_world)
     finally:
         set_rectify(False)
+
+
+def test_compressed_transport_subscribes_image_compressed_and_poses_like_raw(
+        tmp_path, checkpoint, relocalizer):
+    proc, ns = start_node(tmp_path, checkpoint, "compressed", image_transport="compressed")
+    client = make_client(ns, transport="compressed")
+    try:
+        rgb = textured_image(160, 120, 5)
+        K = relocalizer.camera.K
+        stamp = 1_700_000_000_555_000_000
+        pose, _ = send_and_receive(client, rgb, K, stamp)  # png: lossless
+        assert_pose_matches(pose.pose, relocalizer.predict(rgb, K).pose_cam_to_world)
+        assert f"{ns}/{IMAGE}/compressed" in proc.output  # the topic it logs it listens on
+        client.send_camera_info(K, 160, 120, stamp + 1, "cam_optical")
+        bad = encode_compressed(rgb, "png", stamp=stamp + 1, frame_id="cam_optical")
+        from sensor_msgs.msg import CompressedImage
+
+        msg = CompressedImage()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp + 1, 10**9)
+        msg.header.frame_id = "cam_optical"
+        msg.format = bad.format
+        msg.data = bad.data[: len(bad.data) // 2]  # cut: does not decode
+        client.image_pub.publish(msg)
+        diag = client.wait_diagnostics(lambda d: d.get("rejected_compressed") == "1", 15)
+        assert diag.get("rejected_compressed") == "1", diag
+    finally:
+        client.close()
+        assert proc.stop() == 0, proc.output[-3000:]

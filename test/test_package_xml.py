@@ -10,7 +10,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PYTHON_KEYS = {"numpy": "python3-numpy", "cv2": "python3-opencv", "torch": "python3-torch",
                "torchvision": "python3-torchvision", "yaml": "python3-yaml",
                "tqdm": "python3-tqdm", "matplotlib": "python3-matplotlib", "mcap": None,
-               "mcap_ros2": None}
+               "mcap_ros2": None, "rosbags": None,
+               # lz4 and zstandard come with mcap (its chunk compressions)
+               "lz4": None, "zstandard": None}
 
 
 def _imported_top_level_modules() -> set[str]:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from ros_support import REPO, ros_env, unique_namespace
 
-from structpose_ros.bag.reader import read_frames
+from structpose_ros.bag.frames import read_frames
 from structpose_ros.core.covariance import covariance_coverage
 from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.node.config import DEFAULT_MIN_QUALITY

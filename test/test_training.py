@@ -222,6 +222,7 @@ def _fixed_batch_loss(net, data, cfg):
 def test_a_few_training_steps_lower_the_geometry_loss(scene, tmp_path):
     cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=0,
                                     stage1_schedule="constant", keep_checkpoints=1,
+                                    save_geometry_model=True,
                                     shift_max_px=0, jitter_brightness=0.0,
                                     jitter_contrast=0.0, jitter_saturation=0.0)
     data = _data(scene, cfg)
@@ -235,7 +236,8 @@ def test_a_few_training_steps_lower_the_geometry_loss(scene, tmp_path):
 
 def test_pose_stage_freezes_batchnorm_and_barely_moves_non_weighting_parameters(scene, tmp_path):
     cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=2,
-                                    stage2_schedule="constant", keep_checkpoints=1)
+                                    stage2_schedule="constant", keep_checkpoints=1,
+                                    save_geometry_model=True, model_storage="float32")
     result = Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False,
                      log=lambda m: None).run()
     before = load_checkpoint(result.geometry_path).state_dict

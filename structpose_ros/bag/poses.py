@@ -1,8 +1,8 @@
 """Camera poses from a bag (pose topic or /tf), interpolated to the frames' stamps.
 
-A frame is a colour image, depth registered to it and its CameraInfo (paired by
-:func:`structpose_ros.bag.reader.read_frames`), plus the camera's pose in the world,
-interpolated to the image's header stamp from either
+:func:`structpose_ros.bag.frames.read_frames` gives each frame (a colour image with its
+depth and CameraInfo) the camera's pose in the world, interpolated to the image's header
+stamp from either
 
 * a pose topic: ``geometry_msgs/PoseStamped``, ``PoseWithCovarianceStamped`` or
   ``nav_msgs/Odometry``, whose pose is the camera's (its optical frame's) pose in the
@@ -22,63 +22,27 @@ Stamps are integer nanoseconds; poses 4x4 camera-to-world, metres.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from structpose_ros.bag.reader import BagError, BagFrame, iter_messages, read_frames
+from structpose_ros.bag.config import BagSourceConfig
+from structpose_ros.bag.reader import BagError, DamagedBag, iter_messages
 from structpose_ros.core.geometry import (
     invert_pose,
     make_pose,
     quaternion_to_rotation,
     rotation_to_quaternion,
 )
-from structpose_ros.msgs import topics as tp
 from structpose_ros.msgs.poses import rigid_matrix, transform_matrix
 from structpose_ros.msgs.stamps import stamp_to_ns
-from structpose_ros.msgs.topics import FrameTopics
 
 log = logging.getLogger(__name__)
 
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
               "nav_msgs/msg/Odometry")
-
-
-@dataclass(frozen=True)
-class BagSourceConfig:
-    """Topics and pose source of a frame bag.
-
-    Attributes:
-        image_topic, camera_info_topic: colour image and its CameraInfo.
-        depth_topic: depth registered to the colour camera (16UC1 mm or 32FC1 m); "" = none.
-        pose_topic: camera pose topic (used when ``tf_world_frame`` is empty).
-        tf_world_frame: non-empty: take poses from ``/tf`` + ``/tf_static`` as the transform
-            from ``tf_camera_frame`` to this frame.
-        tf_camera_frame: camera frame of the tf lookup; "" = the image's header.frame_id.
-        tf_topic, tf_static_topic: the tf topics.
-        max_pose_gap_s: largest time between two pose samples a stamp is interpolated
-            between (seconds).
-    """
-
-    image_topic: str = tp.IMAGE_TOPIC
-    camera_info_topic: str = tp.CAMERA_INFO_TOPIC
-    depth_topic: str = tp.DEPTH_TOPIC
-    pose_topic: str = tp.GROUND_TRUTH_POSE_TOPIC
-    tf_world_frame: str = ""
-    tf_camera_frame: str = ""
-    tf_topic: str = tp.TF_TOPIC
-    tf_static_topic: str = tp.TF_STATIC_TOPIC
-    max_pose_gap_s: float = 0.5
-
-    def describe(self) -> str:
-        """Where the poses come from, in words."""
-        if self.tf_world_frame:
-            cam = self.tf_camera_frame or "<image frame_id>"
-            return f"{self.tf_topic}+{self.tf_static_topic}: {cam} -> {self.tf_world_frame}"
-        return f"pose topic {self.pose_topic}"
 
 
 # ----------------------------------------------------------------------------- interpolation
@@ -232,13 +196,17 @@ class TfTree:
 # ----------------------------------------------------------------------------- pose reading
 @dataclass
 class BagPoses:
-    """Pose lookup of one bag: a pose track or a tf tree, plus what was read."""
+    """Pose lookup of one bag: a pose track or a tf tree, plus what was read.
+
+    ``damage``: why reading stopped early ("" when the bag was read to its end).
+    """
 
     config: BagSourceConfig
     track: PoseTrack | None = None
     tree: TfTree | None = None
     frame_id: str | None = None
     messages: int = 0
+    damage: str = ""
 
     def pose_at(self, stamp_ns: int, camera_frame: str) -> np.ndarray | None:
         """Camera-to-world pose at ``stamp_ns``, None where it cannot be interpolated."""
@@ -249,29 +217,58 @@ class BagPoses:
         assert self.track is not None
         return self.track.at(stamp_ns, gap)
 
+    def describe(self) -> str:
+        """Where the poses came from and how many samples, in words."""
+        if self.tree is not None:
+            return (f"{self.config.describe()} ({self.messages} tf messages, "
+                    f"{len(self.tree.parent)} frames)")
+        return f"{self.config.describe()} ({self.messages} poses in {self.frame_id!r})"
 
-def read_poses(path: str | Path, config: BagSourceConfig) -> BagPoses:
-    """All pose samples of a bag (pose topic or tf), decoded with the bag's schemas."""
+
+def read_poses(path: str | Path, config: BagSourceConfig, keep_damaged: bool = False
+               ) -> BagPoses:
+    """All pose samples of a bag (pose topic or tf), decoded with the bag's schemas.
+
+    With ``keep_damaged`` a damaged bag gives the samples before the damage (``damage``
+    says where it stopped); otherwise its :class:`DamagedBag` error is raised.
+    """
     path = Path(path)
     out = BagPoses(config)
-    if config.tf_world_frame:
-        out.tree = TfTree()
-        topics = {config.tf_topic, config.tf_static_topic}
-        for topic, schema, _, msg in iter_messages(path, topics):
-            if schema != "tf2_msgs/msg/TFMessage":
-                raise BagError(f"{path}: {topic} carries {schema}, not tf2_msgs/msg/TFMessage")
-            for tf in msg.transforms:
-                try:
-                    T = transform_matrix(tf.transform)
-                except ValueError as err:
-                    raise BagError(f"{path}: {topic} {tf.header.frame_id} -> "
-                                   f"{tf.child_frame_id}: {err}") from None
-                out.tree.add(tf.header.frame_id, tf.child_frame_id, stamp_to_ns(tf.header.stamp),
-                             T, static=topic == config.tf_static_topic)
-            out.messages += 1
-        if not out.tree.parent:
-            raise BagError(f"{path}: no transforms on {config.tf_topic} / {config.tf_static_topic}")
-        return out
+    try:
+        if config.tf_world_frame:
+            _read_tf(path, config, out)
+        else:
+            _read_pose_topic(path, config, out)
+    except DamagedBag as err:
+        if not keep_damaged or (out.tree is not None and not out.tree.parent) or (
+                out.track is not None and not len(out.track)):
+            raise  # nothing readable before the damage
+        out.damage = str(err)
+    if out.tree is not None and not out.tree.parent:
+        raise BagError(f"{path}: no transforms on {config.tf_topic} / {config.tf_static_topic}")
+    if out.track is not None and not len(out.track):
+        raise BagError(f"{path}: no messages on pose topic {config.pose_topic} (use "
+                       "--pose-topic, or --tf-world-frame for poses from /tf)")
+    return out
+
+
+def _read_tf(path: Path, config: BagSourceConfig, out: BagPoses) -> None:
+    out.tree = TfTree()
+    for topic, schema, _, msg in iter_messages(path, {config.tf_topic, config.tf_static_topic}):
+        if schema != "tf2_msgs/msg/TFMessage":
+            raise BagError(f"{path}: {topic} carries {schema}, not tf2_msgs/msg/TFMessage")
+        for tf in msg.transforms:
+            try:
+                T = transform_matrix(tf.transform)
+            except ValueError as err:
+                raise BagError(f"{path}: {topic} {tf.header.frame_id} -> "
+                               f"{tf.child_frame_id}: {err}") from None
+            out.tree.add(tf.header.frame_id, tf.child_frame_id, stamp_to_ns(tf.header.stamp),
+                         T, static=topic == config.tf_static_topic)
+        out.messages += 1
+
+
+def _read_pose_topic(path: Path, config: BagSourceConfig, out: BagPoses) -> None:
     out.track = PoseTrack()
     for topic, schema, _, msg in iter_messages(path, {config.pose_topic}):
         if schema not in POSE_TYPES:
@@ -286,40 +283,3 @@ def read_poses(path: str | Path, config: BagSourceConfig) -> BagPoses:
         except ValueError as err:
             raise BagError(f"{path}: {topic} message {out.messages + 1}: {err}") from None
         out.messages += 1
-    if not len(out.track):
-        raise BagError(f"{path}: no messages on pose topic {config.pose_topic} (use "
-                       "--pose-topic, or --tf-world-frame for poses from /tf)")
-    return out
-
-
-@dataclass
-class BagReadStats:
-    """Frames read from a bag and those skipped for want of a pose."""
-
-    frames: int = 0
-    without_pose: int = 0
-
-
-def iter_bag_frames(path: str | Path, config: BagSourceConfig, need_pose: bool = True,
-                    stats: BagReadStats | None = None
-                    ) -> Iterator[tuple[BagFrame, np.ndarray | None]]:
-    """(frame, camera-to-world pose) pairs of a bag, in stamp order of pairing.
-
-    With ``need_pose`` frames whose stamp has no pose are skipped (and counted in ``stats``);
-    otherwise they come with None.
-    """
-    path = Path(path)
-    stats = BagReadStats() if stats is None else stats
-    poses = read_poses(path, config) if need_pose else None
-    topics = FrameTopics(image=config.image_topic, camera_info=config.camera_info_topic,
-                       depth=config.depth_topic or None, pose=None)
-    for frame in read_frames(path, topics):
-        pose = poses.pose_at(frame.stamp_ns, frame.frame_id) if poses is not None else None
-        if pose is None and need_pose:
-            stats.without_pose += 1
-            continue
-        stats.frames += 1
-        yield frame, pose
-    if stats.without_pose:
-        log.warning("%s: %d frames skipped: no pose at their stamps from %s", path,
-                    stats.without_pose, config.describe())

@@ -1,43 +1,47 @@
-"""Reading MCAP bags in the rosbag2 (ROS 2 Jazzy) layout: messages, raw playback, frames.
+"""Reading rosbag2 bags, MCAP or sqlite3: topics, decoded messages, raw messages for playback.
 
-:func:`iter_messages` streams ``(topic, schema_name, log_time_ns, message)`` in file order;
-:func:`iter_raw` gives the CDR bytes in log-time order for playback; :func:`read_frames`
-pairs colour image, camera info, depth and ground-truth pose into :class:`BagFrame`, with
-the image and CameraInfo checks of :mod:`structpose_ros.msgs.checks`. A truncated or corrupt
-bag gives its valid prefix, then :class:`BagError` saying how far reading got. Times are
-integer nanoseconds (header stamps and MCAP log times).
+A bag is an ``.mcap`` or ``.db3`` file, or a rosbag2 folder (its ``metadata.yaml`` lists the
+files; without one, its ``*.mcap`` / ``*.db3`` files in name order). :func:`iter_messages`
+streams ``(topic, schema_name, log_time_ns, message)``; :func:`iter_raw` the CDR bytes, for
+playback; :func:`bag_topics` lists the topics. MCAP files are read by a streaming reader that
+checks chunk, data-section and summary CRCs and needs no index, so a truncated file or one
+whose summary is damaged still gives every message before the damage; messages are decoded
+with the bag's own ``ros2msg`` schemas. sqlite3 files are read through rosbags and decoded
+with its Jazzy typestore (plus the definitions the bag stores). In both, the valid prefix
+of a damaged file comes first, then :class:`BagError` saying where and how far reading got.
+Frames (image + camera info + depth + pose) are paired in :mod:`structpose_ros.bag.frames`.
+Times are integer nanoseconds (header stamps and log times).
 """
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 import struct
 import zlib
-from collections import OrderedDict
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
 import yaml
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Header, Message, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
+from rosbags.interfaces import MessageDefinitionFormat
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from structpose_ros.msgs.checks import check_camera_info
-from structpose_ros.msgs.images import depth_metres, image_rgb
-from structpose_ros.msgs.poses import pose_matrix
-from structpose_ros.msgs.stamps import stamp_to_ns
-from structpose_ros.msgs.topics import FrameTopics
-from structpose_ros.msgs.types import CameraInfoLike
+from structpose_ros.bag import schemas
 
 log = logging.getLogger(__name__)
-#: The topics of the bags the project writes (:mod:`structpose_ros.msgs.topics`).
-DEFAULT_TOPICS = FrameTopics()
+#: File endings of the two rosbag2 storages.
+STORAGES = {".mcap": "mcap", ".db3": "sqlite3"}
 
 _READ_ERRORS = (McapError, struct.error, ValueError, UnicodeDecodeError, RuntimeError, KeyError,
                 IndexError, OverflowError, EOFError)
@@ -47,27 +51,12 @@ class BagError(RuntimeError):
     """A bag that cannot be read (on) or written; the text says where and how far it got."""
 
 
-@dataclass
-class BagFrame:
-    """One colour image with its intrinsics and, when the bag has them, depth and pose.
+class DamagedBag(BagError):
+    """A bag file that ends or breaks early (truncated, bad CRC, damaged rows).
 
-    ``rgb`` (H, W, 3) uint8; ``K`` (3, 3) float64 pixels of the camera ``frame_id`` (optical
-    frame, x right, y down, z forward); ``depth_m`` (H, W) float32 metres registered to that
-    camera, NaN = invalid; ``pose_cam_to_world`` (4, 4) camera-to-``pose_frame_id`` transform;
-    ``D`` the distortion coefficients of ``distortion_model``.
+    Raised after every message before the damage was given out; readers that keep the
+    readable part catch this one.
     """
-
-    stamp_ns: int
-    rgb: np.ndarray
-    K: np.ndarray
-    depth_m: np.ndarray | None
-    pose_cam_to_world: np.ndarray | None
-    frame_id: str
-    width: int
-    height: int
-    distortion_model: str = "plumb_bob"
-    D: np.ndarray = field(default_factory=lambda: np.zeros(5))
-    pose_frame_id: str | None = None
 
 
 class BagMessage(NamedTuple):
@@ -77,17 +66,6 @@ class BagMessage(NamedTuple):
     schema_name: str
     log_time_ns: int
     message: Any
-
-
-@dataclass
-class PairingStats:
-    """What :func:`read_frames` paired and what it could not pair (message counts)."""
-
-    frames: int = 0
-    unpaired_images: int = 0
-    unpaired_depth: int = 0
-    unpaired_poses: int = 0
-    messages: int = 0
 
 
 # ----------------------------------------------------------------------------------- reader
@@ -103,14 +81,24 @@ def _summary_crc_ok(f: Any, size: int) -> bool:
     return zlib.crc32(covered) == crc
 
 
+def _storage(path: Path) -> str:
+    if path.suffix not in STORAGES:
+        raise BagError(f"{path}: not a rosbag2 storage file (.mcap or .db3)")
+    return STORAGES[path.suffix]
+
+
 def bag_files(path: str | os.PathLike) -> list[Path]:
-    """The MCAP files of a bag: the file itself, or a rosbag2 folder's files in order.
+    """The storage files of one bag: the file itself, or a rosbag2 folder's files in order.
 
     A folder's order is its ``metadata.yaml``'s ``relative_file_paths`` when present, else
-    its ``*.mcap`` files sorted by name. Raises BagError for a folder without MCAP files.
+    its ``*.mcap`` and ``*.db3`` files sorted by name. Raises BagError for a path that is
+    neither, naming what it found.
     """
     path = Path(path)
+    if not path.exists():
+        raise BagError(f"{path}: no such bag (file or rosbag2 folder)")
     if not path.is_dir():
+        _storage(path)
         return [path]
     meta = path / "metadata.yaml"
     if meta.is_file():
@@ -120,29 +108,32 @@ def bag_files(path: str | os.PathLike) -> list[Path]:
         except (yaml.YAMLError, KeyError, TypeError) as err:
             raise BagError(f"{meta}: not rosbag2 bag metadata ({err})") from err
     else:
-        files = sorted(path.glob("*.mcap"))
-    if not files or any(f.suffix != ".mcap" for f in files):
-        raise BagError(f"{path}: a rosbag2 folder with MCAP files was expected, found "
-                       f"{[f.name for f in files]}")
+        files = sorted(p for p in path.iterdir() if p.suffix in STORAGES)
+    if not files or any(f.suffix not in STORAGES for f in files):
+        raise BagError(f"{path}: a rosbag2 folder with .mcap or .db3 files was expected, "
+                       f"found {[f.name for f in files]}")
     return files
 
 
 def find_bags(path: str | os.PathLike) -> list[Path]:
-    """The bags ``path`` stands for: an ``.mcap`` file, or each ``.mcap`` file of a folder.
+    """The bags ``path`` stands for: a bag file, a rosbag2 folder, or each bag in a folder.
 
-    A folder's files are taken as separate recordings, sorted by name (see
-    :func:`bag_files` for the files of one rosbag2 bag).
+    A folder with ``metadata.yaml`` is one bag; any other folder holds separate recordings
+    (its ``.mcap`` / ``.db3`` files and rosbag2 sub-folders, sorted by name).
     """
     path = Path(path)
     if path.is_file():
-        if path.suffix != ".mcap":
-            raise BagError(f"{path}: not an .mcap bag (and not a scene folder)")
+        _storage(path)
         return [path]
-    files = sorted(path.glob("*.mcap")) if path.is_dir() else []
-    if not files:
+    if path.is_dir() and (path / "metadata.yaml").is_file():
+        return [path]
+    found = sorted(p for p in path.iterdir() if p.suffix in STORAGES
+                   or (p / "metadata.yaml").is_file()) if path.is_dir() else []
+    if not found:
         raise BagError(f"{path}: neither a scene folder in the 7-Scenes layout (split files "
-                       "or seq-* folders) nor an .mcap bag or folder of .mcap files")
-    return files
+                       "or seq-* folders) nor a bag (.mcap, .db3, rosbag2 folder) or a folder "
+                       "of bags")
+    return found
 
 
 @dataclass(frozen=True)
@@ -155,12 +146,25 @@ class TopicInfo:
 
 
 def bag_topics(path: str | os.PathLike) -> list[TopicInfo]:
-    """Topics of an MCAP bag from its summary (CDR channels with a ros2msg schema)."""
-    path = Path(path)
+    """Topics of a bag (CDR topics with a type), message counts summed over its files.
+
+    MCAP: from the summary (BagError when it is missing or unreadable: the file was not
+    closed properly); sqlite3: from the ``topics`` table.
+    """
+    counts: dict[str, tuple[str, int]] = {}
+    for file in bag_files(path):
+        found = _sqlite_topics(file) if _storage(file) == "sqlite3" else _mcap_topics(file)
+        for t in found:
+            kind, n = counts.get(t.name, (t.type, 0))
+            counts[t.name] = (kind, n + t.count)
+    return [TopicInfo(name, kind, n) for name, (kind, n) in counts.items()]
+
+
+def _mcap_topics(path: Path) -> list[TopicInfo]:
     try:
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
-    except Exception as err:  # noqa: BLE001 - any reader failure is "not a playable bag"
+    except Exception as err:  # noqa: BLE001 - any reader failure is "no usable summary"
         raise BagError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})"
                        ) from None
     if summary is None:
@@ -175,50 +179,71 @@ def bag_topics(path: str | os.PathLike) -> list[TopicInfo]:
     return out
 
 
+def _open_sqlite(path: Path) -> Sqlite3Reader:
+    reader = Sqlite3Reader(path)
+    try:
+        reader.open()
+    except Exception as err:  # noqa: BLE001 - apsw and rosbags errors alike
+        raise BagError(f"{path}: not a readable rosbag2 sqlite3 file "
+                       f"({type(err).__name__}: {err})") from None
+    return reader
+
+
+def _sqlite_topics(path: Path) -> list[TopicInfo]:
+    reader = _open_sqlite(path)
+    try:
+        return [TopicInfo(c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections
+                if getattr(c.ext, "serialization_format", "cdr") == "cdr"]
+    finally:
+        reader.close()
+
+
+def topics_present(path: str | os.PathLike) -> dict[str, TopicInfo] | None:
+    """The bag's topics by name; None when that cannot be known before reading the data."""
+    try:
+        return {t.name: t for t in bag_topics(path)}
+    except BagError:
+        return None
+
+
 def iter_raw(path: str | os.PathLike, topics: set[str] | None = None
              ) -> Iterator[tuple[int, str, bytes]]:
-    """(log_time_ns, topic, CDR bytes) of a bag in log-time order (for playback)."""
-    with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(
-                topics=None if topics is None else sorted(topics), log_time_order=True):
-            yield message.log_time, channel.topic, message.data
+    """(log_time_ns, topic, CDR bytes) of a bag in file order, CRCs checked (for playback).
 
-
-def _topics_in_summary(path: Path) -> set[str] | None:
-    """Topics listed in the bag's summaries, None when a file has no readable summary."""
-    topics: set[str] = set()
-    try:
-        for file in bag_files(path):
-            with open(file, "rb") as f:
-                summary = make_reader(f).get_summary()
-            if summary is None:
-                return None
-            topics |= {c.topic for c in summary.channels.values()}
-    except Exception:  # noqa: BLE001 - a probe: any failure means "no usable summary"
-        return None
-    return topics
+    File order is log-time order for bags written by rosbag2 and by this project, which
+    store messages as they arrive. The valid prefix of a damaged file comes first, then
+    :class:`BagError` naming the file and where reading stopped.
+    """
+    for m in _iter(path, topics, decode=False):
+        yield m.log_time_ns, m.topic, m.message
 
 
 def iter_messages(path: str | os.PathLike, topics: set[str] | list[str] | None = None
                   ) -> Iterator[BagMessage]:
-    """Decoded messages of an MCAP bag in file order, optionally only those on ``topics``.
+    """Decoded messages of a bag in file order, optionally only those on ``topics``.
 
-    ``path``: an ``.mcap`` file or a rosbag2 folder (its files in order, see
-    :func:`bag_files`). Streams each file (no index needed), checks chunk, data-section and
-    summary CRCs where the writer stored them, and decodes CDR with the bag's own ``ros2msg``
-    schemas (messages of other encodings come as raw bytes). After the valid prefix of a
-    truncated or corrupt file it raises :class:`BagError` with the message count and byte
-    offset reached.
+    ``path``: a bag file or rosbag2 folder (its files in order, see :func:`bag_files`).
+    Messages of encodings other than CDR come as raw bytes. After the valid prefix of a
+    truncated or corrupt file it raises :class:`BagError` with the message count and the
+    byte offset (MCAP) reached.
     """
+    yield from _iter(path, None if topics is None else set(topics), decode=True)
+
+
+def _iter(path: str | os.PathLike, topics: set[str] | None, decode: bool
+          ) -> Iterator[BagMessage]:
     for file in bag_files(path):
-        yield from _iter_file(file, None if topics is None else set(topics))
+        if _storage(file) == "sqlite3":
+            yield from _iter_sqlite(file, topics, decode)
+        else:
+            yield from _iter_mcap(file, topics, decode)
 
 
 class _RecordDecoder:
     """Keeps a file's schemas and channels and decodes the messages of its records."""
 
-    def __init__(self, path: Path, wanted: set[str] | None) -> None:
-        self.path, self.wanted = path, wanted
+    def __init__(self, path: Path, wanted: set[str] | None, decode: bool) -> None:
+        self.path, self.wanted, self.decode_messages = path, wanted, decode
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.decoders = DecoderFactory()
@@ -238,7 +263,8 @@ class _RecordDecoder:
                 if self.wanted is not None and channel.topic not in self.wanted:
                     continue
                 schema = self.schemas.get(channel.schema_id)
-                decoder = self.decoders.decoder_for(channel.message_encoding, schema)
+                decoder = self.decoders.decoder_for(channel.message_encoding, schema) \
+                    if self.decode_messages else None
                 msg = rec.data if decoder is None else decoder(rec.data)
                 decoded.append(BagMessage(channel.topic, schema.name if schema else "",
                                           rec.log_time, msg))
@@ -259,14 +285,61 @@ def _read_error(err: Exception, at_end: bool) -> str:
     return f"{kind}: {name}" + (f": {err}" if str(err) else "")
 
 
-def _iter_file(path: Path, wanted: set[str] | None) -> Iterator[BagMessage]:
-    """:func:`iter_messages` of one MCAP file."""
+def _salvage_chunk(f: Any, offset: int, size: int) -> list[Any]:
+    """The whole records at the start of a chunk record at ``offset`` cut by the end of file.
+
+    A truncated file often ends inside its last chunk; the records before the cut are as
+    written (the chunk's CRC, which covers all of it, cannot be checked). Compressed chunks
+    are decompressed as far as their bytes go. Nothing when the record is not a chunk or its
+    header is cut.
+    """
+    f.seek(offset)
+    raw = f.read(size - offset)
+    if len(raw) < 1 + 8 + 28 or raw[0] != Opcode.CHUNK:
+        return []
+    pos = 1 + 8 + 8 + 8 + 8 + 4
+    (n,) = struct.unpack_from("<I", raw, pos)
+    compression = raw[pos + 4: pos + 4 + n].decode("utf-8", "replace")
+    pos += 4 + n + 8  # the records' byte length, which runs past the end
+    data = raw[pos:]
+    try:
+        if compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.LZ4FrameDecompressor().decompress(data)
+        elif compression == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        elif compression:
+            return []
+    except Exception:  # noqa: BLE001 - what cannot be decompressed is lost
+        return []
+    records: list[Any] = []
+    stream = ReadDataStream(io.BytesIO(data))
+    while len(data) - stream.count >= 9:
+        opcode, length = stream.read1(), stream.read8()
+        if length > len(data) - stream.count:
+            break  # the record the file was cut in
+        if opcode == Opcode.MESSAGE:
+            records.append(Message.read(stream, length))
+        elif opcode == Opcode.CHANNEL:
+            records.append(Channel.read(stream))
+        elif opcode == Opcode.SCHEMA:
+            records.append(Schema.read(stream))
+        else:
+            stream.read(length)
+    return records
+
+
+def _iter_mcap(path: Path, wanted: set[str] | None, decode: bool) -> Iterator[BagMessage]:
+    """The messages of one MCAP file, streamed (no index needed), CRCs checked."""
     size = path.stat().st_size
-    decoder = _RecordDecoder(path, wanted)
+    decoder = _RecordDecoder(path, wanted, decode)
     count, offset, footer = 0, 0, None
 
-    def fail(what: str) -> BagError:
-        return BagError(f"{path}: {what} at byte {offset} of {size}, after {count} messages")
+    def fail(what: str) -> DamagedBag:
+        return DamagedBag(f"{path}: {what} at byte {offset} of {size}, after {count} messages")
 
     with open(path, "rb") as f:
         records = StreamReader(f, emit_chunks=True, validate_crcs=True,
@@ -282,7 +355,13 @@ def _iter_file(path: Path, wanted: set[str] | None) -> Iterator[BagMessage]:
             except StopIteration:
                 break
             except _READ_ERRORS as err:
-                raise fail(_read_error(err, f.tell() >= size)) from err
+                at_end = f.tell() >= size
+                salvaged = decoder.decode(_salvage_chunk(f, offset, size)) if at_end else []
+                for msg in salvaged:  # whole records of a chunk cut by the end of the file
+                    yield msg
+                    count += 1
+                extra = f" ({len(salvaged)} messages of the cut chunk kept)" if salvaged else ""
+                raise fail(_read_error(err, at_end) + extra) from err
             for msg in decoded:
                 yield msg
                 count += 1
@@ -295,133 +374,111 @@ def _iter_file(path: Path, wanted: set[str] | None) -> Iterator[BagMessage]:
             raise fail("summary CRC mismatch (corrupt summary section)")
 
 
-class _Pairer:
-    """Pairs messages by header stamp; camera info: latest of the frame_id at or before."""
+def _iter_sqlite(path: Path, wanted: set[str] | None, decode: bool) -> Iterator[BagMessage]:
+    """The messages of one rosbag2 sqlite3 file in timestamp order, decoded through rosbags.
 
-    def __init__(self, topics: FrameTopics, need_depth: bool, need_pose: bool, max_pending: int,
-                 stats: PairingStats):
-        self.topics, self.need_depth, self.need_pose = topics, need_depth, need_pose
-        self.max_pending, self.stats = max_pending, stats
-        self.pending: OrderedDict[int, dict[str, Any]] = OrderedDict()
-        self.infos: dict[str, list[tuple[int, Any]]] = {}
-
-    def add(self, m: BagMessage) -> Iterator[BagFrame]:
-        stamp = stamp_to_ns(m.message.header.stamp)
-        if m.topic == self.topics.camera_info:
-            history = self.infos.setdefault(m.message.header.frame_id, [])
-            history.append((stamp, m.message))
-            history.sort(key=lambda x: x[0])
-            del history[:-64]
-            ready = list(self.pending)
-        else:
-            kind = {self.topics.image: "image", self.topics.depth: "depth",
-                    self.topics.pose: "pose"}[m.topic]
-            self.pending.setdefault(stamp, {})[kind] = m.message
-            ready = [stamp]
-            while len(self.pending) > self.max_pending:
-                self._drop(self.pending.popitem(last=False)[1])
-        for s in ready:
-            frame = self._complete(s)
-            if frame is not None:
-                yield frame
-
-    def _camera_info(self, image: Any, stamp: int) -> Any:
-        history = self.infos.get(image.header.frame_id, [])
-        before = [msg for s, msg in history if s <= stamp]
-        return before[-1] if before else None
-
-    def _complete(self, stamp: int) -> BagFrame | None:
-        parts = self.pending.get(stamp, {})
-        if "image" not in parts or (self.need_depth and "depth" not in parts) or \
-                (self.need_pose and "pose" not in parts):
-            return None
-        info = self._camera_info(parts["image"], stamp)
-        if info is None:
-            return None
-        del self.pending[stamp]
-        self.stats.frames += 1
-        return _to_frame(stamp, parts, info)
-
-    def _drop(self, parts: dict[str, Any]) -> None:
-        self.stats.unpaired_images += "image" in parts
-        self.stats.unpaired_depth += "depth" in parts
-        self.stats.unpaired_poses += "pose" in parts
-
-    def finish(self) -> None:
-        for parts in self.pending.values():
-            self._drop(parts)
-        self.pending.clear()
-
-
-def _to_frame(stamp: int, parts: dict[str, Any], info: CameraInfoLike) -> BagFrame:
-    image = parts["image"]
-    rgb = image_rgb(image)
-    h, w = rgb.shape[:2]
-    frame_id = image.header.frame_id
-    K, D, model = check_camera_info(info, w, h, frame_id)
-    depth = None
-    if "depth" in parts:
-        d = parts["depth"]
-        if d.header.frame_id != frame_id:
-            raise ValueError(
-                f"depth Image.header.frame_id {d.header.frame_id!r} is not the colour camera's "
-                f"{frame_id!r}: read_frames needs depth registered to the colour camera")
-        depth = depth_metres(d)
-        if depth.shape != (h, w):
-            raise ValueError(f"depth image {depth.shape[1]}x{depth.shape[0]} does not "
-                             f"match the {w}x{h} colour image")
-    pose = parts.get("pose")
-    return BagFrame(
-        stamp_ns=stamp, rgb=rgb, K=K, depth_m=depth,
-        pose_cam_to_world=None if pose is None else pose_matrix(pose.pose),
-        frame_id=frame_id, width=w, height=h, distortion_model=model, D=D,
-        pose_frame_id=None if pose is None else pose.header.frame_id)
-
-
-def read_frames(path: str | os.PathLike, topics: FrameTopics = DEFAULT_TOPICS,
-                stats: PairingStats | None = None, max_pending: int = 64) -> Iterator[BagFrame]:
-    """Frames of a bag (``.mcap`` file or rosbag2 folder) paired by header stamp.
-
-    A frame is a colour image + camera info (+ depth, + pose) with equal header stamps.
-
-    Depth and pose are awaited when their topic is set in ``topics`` and (for a bag with a
-    readable summary) present in the bag; otherwise they come as None. Camera info is the
-    latest one of the image's frame_id stamped at or before the image. At most
-    ``max_pending`` stamps wait for their partners; older ones and those left at the end are
-    counted in ``stats`` (a :class:`PairingStats` to fill) and logged. Raises BagError for a
-    bag without the image or camera-info topic and, after the frames read so far, for a
-    truncated or corrupt bag or a message that cannot be converted.
+    Types the Jazzy typestore lacks are registered from the definitions the bag stores;
+    messages of a type with no definition come as raw bytes.
     """
-    path = Path(path)
-    stats = PairingStats() if stats is None else stats
-    present = _topics_in_summary(path)
-    if present is not None:
-        missing = [t for t in (topics.image, topics.camera_info) if t not in present]
-        if missing:
-            raise BagError(f"{path}: no topic {', '.join(missing)}; it has {sorted(present)}")
-    need_depth = bool(topics.depth) and (present is None or topics.depth in present)
-    need_pose = bool(topics.pose) and (present is None or topics.pose in present)
-    wanted = {topics.image, topics.camera_info} | ({topics.depth} if topics.depth and need_depth
-                                                   else set()) \
-        | ({topics.pose} if topics.pose and need_pose else set())
-    pairer = _Pairer(topics, need_depth, need_pose, max_pending, stats)
     try:
-        for m in iter_messages(path, wanted):
-            stats.messages += 1
-            try:
-                yield from pairer.add(m)
-            except (ValueError, AttributeError) as err:
-                raise BagError(f"{path}: {m.topic} message {stats.messages} stamped "
-                               f"{stamp_to_ns(m.message.header.stamp)} ns: {err}") from err
+        reader = _open_sqlite(path)
     except BagError as err:
-        _finish_pairing(path, pairer, stats)
-        raise BagError(f"{err} ({stats.frames} frames)") from err
-    _finish_pairing(path, pairer, stats)
+        yield from _recover_sqlite(path, wanted, decode, str(err))
+        return
+    count, stamp = 0, None
+    try:
+        chosen = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        store = _typestore_for(reader.connections) if decode else None
+        rows = reader.messages(chosen) if chosen else iter(())
+        while True:
+            try:
+                conn, stamp, data = next(rows)
+                msg: Any = bytes(data)
+                if store is not None and conn.msgtype in store.fielddefs:
+                    msg = store.deserialize_cdr(data, conn.msgtype)
+            except StopIteration:
+                break
+            except Exception as err:  # noqa: BLE001 - apsw, sqlite and CDR errors alike
+                raise DamagedBag(f"{path}: damaged sqlite3 data ({type(err).__name__}: {err}) "
+                               f"after {count} messages (last log time {stamp} ns)") from err
+            yield BagMessage(conn.topic, conn.msgtype, int(stamp), msg)
+            count += 1
+    finally:
+        reader.close()
 
 
-def _finish_pairing(path: Path, pairer: _Pairer, stats: PairingStats) -> None:
-    pairer.finish()
-    if stats.unpaired_images + stats.unpaired_depth + stats.unpaired_poses:
-        log.warning("%s: %d frames; unpaired: %d images, %d depth, %d poses", path,
-                    stats.frames, stats.unpaired_images, stats.unpaired_depth,
-                    stats.unpaired_poses)
+def _recover_sqlite(path: Path, wanted: set[str] | None, decode: bool, why: str
+                    ) -> Iterator[BagMessage]:
+    """The rows of a damaged sqlite3 file before the damage, in insertion order.
+
+    rosbags cannot open a file whose pages are cut or broken. A copy of its whole pages,
+    with the page count in its header set to match (a cut file holds fewer than it says),
+    lets sqlite read the ``topics`` table and the ``messages`` rows up to the first broken
+    page. The file is then reported damaged (:class:`DamagedBag`), after the rows read.
+    """
+    import tempfile
+
+    data = path.read_bytes()
+    if len(data) < 100 or not data.startswith(b"SQLite format 3\0"):
+        raise BagError(why)
+    page = int.from_bytes(data[16:18], "big")
+    page = 65536 if page == 1 else max(page, 512)
+    pages = len(data) // page
+    fixed = bytearray(data[: pages * page])
+    fixed[28:32] = pages.to_bytes(4, "big")
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / path.name
+        copy.write_bytes(bytes(fixed))
+        yield from _rows_before_damage(path, copy, wanted, decode, why)
+
+
+def _rows_before_damage(path: Path, copy: Path, wanted: set[str] | None, decode: bool,
+                        why: str) -> Iterator[BagMessage]:
+    import sqlite3
+
+    count = 0
+    db = sqlite3.connect(f"file:{copy}?mode=ro&immutable=1", uri=True)
+    try:
+        try:
+            topics = {tid: (name, kind) for tid, name, kind in
+                      db.execute("SELECT id, name, type FROM topics")}
+        except sqlite3.Error:
+            raise BagError(why) from None
+        rows = db.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id")
+        while True:
+            try:
+                row = next(rows)
+            except StopIteration:
+                break
+            except sqlite3.Error as err:
+                raise DamagedBag(f"{path}: damaged sqlite3 file ({err}) after {count} "
+                                 "messages") from None
+            topic, kind = topics.get(row[0], ("", ""))
+            if not topic or (wanted is not None and topic not in wanted):
+                continue
+            msg: Any = bytes(row[2])
+            if decode and kind in schemas.TYPESTORE.fielddefs:
+                msg = schemas.decode(msg, kind)
+            yield BagMessage(topic, kind, int(row[1]), msg)
+            count += 1
+        raise DamagedBag(f"{path}: damaged sqlite3 file ({why.split(': ', 1)[-1]}); read "
+                         f"{count} messages with sqlite directly")
+    finally:
+        db.close()
+
+
+def _typestore_for(connections: list[Any]) -> Any:
+    """The Jazzy typestore, plus the ``ros2msg`` definitions a bag stores for other types."""
+    store = schemas.TYPESTORE
+    extra = [c for c in connections if c.msgtype not in store.fielddefs
+             and c.msgdef.format == MessageDefinitionFormat.MSG and c.msgdef.data]
+    if not extra:
+        return store
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for c in extra:
+        try:
+            store.register(get_types_from_msg(c.msgdef.data, c.msgtype))
+        except Exception as err:  # noqa: BLE001 - a definition rosbags cannot parse
+            log.warning("%s: cannot use the bag's definition of %s (%s); its messages stay "
+                        "raw bytes", c.topic, c.msgtype, err)
+    return store

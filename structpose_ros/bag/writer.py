@@ -27,12 +27,8 @@ from mcap.exceptions import McapError
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 
-# mcap-ros2-support's own Writer encodes through serialize_dynamic; that Writer cannot set
-# channel metadata (QoS) or index kinds, so the plain mcap Writer is used around the encoder.
-from mcap_ros2._dynamic import serialize_dynamic
-
 from structpose_ros.bag import schemas as ros_schemas
-from structpose_ros.bag.reader import DEFAULT_TOPICS, BagError
+from structpose_ros.bag.reader import BagError
 from structpose_ros.msgs import builders
 from structpose_ros.msgs.images import numpy_to_image
 from structpose_ros.msgs.topics import FrameTopics
@@ -51,6 +47,8 @@ DEFAULT_QOS: dict[str, Any] = {
     "deadline": _INFINITE, "lifespan": _INFINITE, "liveliness": "automatic",
     "liveliness_lease_duration": _INFINITE, "avoid_ros_namespace_conventions": False,
 }
+#: The topics of the bags the project writes (:mod:`structpose_ros.msgs.topics`).
+DEFAULT_TOPICS = FrameTopics()
 _COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4,
                 "zstd": CompressionType.ZSTD}
 
@@ -89,7 +87,6 @@ class BagWriter:
         self._custom_data = dict(custom_data or {})
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, dict[str, Any]] = {}
-        self._encoders: dict[str, Any] = {}
         self._start: int | None = None
         self._end = 0
         self._closed = False
@@ -131,9 +128,7 @@ class BagWriter:
         msg_type = ros_schemas.canonical_type(msg_type)
         if topic in self._topics:
             raise BagError(f"{self.path}: topic {topic} was already added")
-        if msg_type not in self._encoders:
-            text = ros_schemas.schema_text(msg_type)
-            self._encoders[msg_type] = serialize_dynamic(msg_type, text)[msg_type]
+        ros_schemas.schema_text(msg_type)  # an unknown type fails here, not at the first write
         self._topics[topic] = {"type": msg_type, "count": 0,
                                "qos": [dict(DEFAULT_QOS if qos is None else qos)]}
         if self._mcap is not None:
@@ -145,8 +140,8 @@ class BagWriter:
         if topic not in self._topics:
             raise BagError(f"{self.path}: topic {topic} was not added")
         try:
-            data = self._encoders[self._topics[topic]["type"]](msg)
-        except (ValueError, TypeError, struct.error, AttributeError) as err:
+            data = ros_schemas.encode(msg, self._topics[topic]["type"])
+        except (ValueError, TypeError, OverflowError, struct.error, AttributeError) as err:
             raise BagError(f"{self.path}: cannot encode a {self._topics[topic]['type']} "
                            f"for {topic}: {err}") from err
         self.write_serialized(topic, data, log_time_ns, publish_time_ns)

@@ -145,7 +145,7 @@ def _train(args: AccuracyOptions, scene: Path, budget_s: float, device: Any) -> 
     # The budget, not the profile's epoch counts, ends each stage (and drives its cosine
     # schedule), so structpose trains exactly as long as PoseNet does.
     config = profile("cpu").replace(
-        seed=args.seed, backbone_weights=args.backbone_weights,
+        seed=args.seed, backbone_weights=args.backbone_weights, save_geometry_model=True,
         stage1_epochs=BUDGET_EPOCHS, stage2_epochs=BUDGET_EPOCHS,
         stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
         stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
@@ -164,6 +164,11 @@ def _train(args: AccuracyOptions, scene: Path, budget_s: float, device: Any) -> 
                                            "posenet": time.perf_counter() - t0})
 
 
+def _path(path: Path | None) -> Path:
+    assert path is not None, "the benchmark trains with save_geometry_model"
+    return path
+
+
 def _evaluate_all(args: AccuracyOptions, scene: Path, trained: _Trained, dev: str
                   ) -> tuple[list[Row], dict[str, dict[str, Any]]]:
     """Phase 3: every method on the test frames, structpose on training frames; the plot."""
@@ -177,7 +182,7 @@ def _evaluate_all(args: AccuracyOptions, scene: Path, trained: _Trained, dev: st
     estimators: list[tuple[str, Estimator, bool, str]] = [
         ("structpose", StructposeEstimator(model, dev), False, "structpose"),
         ("structpose, uniform weights", StructposeEstimator(model, dev, True), True, "uniform"),
-        ("structpose, geometry stage only", StructposeEstimator(result.geometry_path, dev),
+        ("structpose, geometry stage only", StructposeEstimator(_path(result.geometry_path), dev),
          False, "geometry-only"),
         ("PnP-RANSAC on structpose coords", PnPEstimator(model, dev), False, "pnp"),
         ("PoseNet (Kendall)", PoseNetEstimator(trained.posenet_path, dev), False, "posenet"),

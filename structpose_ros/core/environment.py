@@ -17,9 +17,10 @@ PROCESS_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 
 
 def prepare_process() -> None:
-    """Set :data:`PROCESS_ENVIRONMENT` defaults; warn when torch is already imported."""
-    if "torch" in sys.modules:
-        print("structpose_ros: torch was imported before the process environment was set; "
-              "OMP_WAIT_POLICY may not take effect", file=sys.stderr)
+    """Set :data:`PROCESS_ENVIRONMENT` defaults; warn when that comes too late for torch."""
+    late = [k for k in PROCESS_ENVIRONMENT if k not in os.environ]
+    if late and "torch" in sys.modules:
+        print(f"structpose_ros: torch was imported before {', '.join(late)} was set; it may "
+              "not take effect", file=sys.stderr)
     for key, value in PROCESS_ENVIRONMENT.items():
         os.environ.setdefault(key, value)

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from structpose_ros.bag.config import DEFAULT_SOURCE, BagSourceConfig
+from structpose_ros.bag.frames import FrameReport
 from structpose_ros.core.covariance import (
     DEFAULT_COVARIANCE_SCALE,
     CalibrationResult,
@@ -27,6 +29,11 @@ from structpose_ros.core.covariance import (
 )
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation.replay import Predictor, run_frames
+
+#: The fewest check frames, and the share of them inside the 95% ellipsoid, for which fitted
+#: factors are accepted (both blocks).
+MIN_CHECK_FRAMES = 20
+CHECK_COVERAGE = (0.80, 0.99)
 
 
 @dataclass
@@ -48,14 +55,19 @@ class CalibrationData:
 
 
 def collect(relocalizer: Predictor, bags: list[Path], min_quality: float,
+            source: BagSourceConfig = DEFAULT_SOURCE, report: FrameReport | None = None,
             progress: bool = True) -> CalibrationData:
-    """Errors and raw covariances of the frames of ``bags`` that would be published."""
+    """Errors and raw covariances of the frames of ``bags`` that would be published.
+
+    Every frame needs ground truth: a bag without the pose source is an error naming it.
+    """
     from tqdm import tqdm
 
     ep, cp, er, cr = [], [], [], []
     for bag in bags:
         for r in tqdm(run_frames(relocalizer, bag, RobotFrames.identity(),
-                                 DEFAULT_COVARIANCE_SCALE, min_quality),
+                                 DEFAULT_COVARIANCE_SCALE, min_quality, source,
+                                 report=report, need_pose=True),
                       desc=f"calibrate {bag.name}", unit="frame", disable=not progress,
                       file=sys.stderr):
             raw = r.decision.raw_covariance
@@ -77,3 +89,16 @@ def fit(fit_data: CalibrationData, check_data: CalibrationData
                       check_data.position_errors, check_data.position_covs),
             calibrate(fit_data.rotation_errors, fit_data.rotation_covs,
                       check_data.rotation_errors, check_data.rotation_covs))
+
+
+def check_problem(position: CalibrationResult, rotation: CalibrationResult) -> str:
+    """Why fitted factors are not to be used ("" when they hold on the check frames)."""
+    if position.check_frames < MIN_CHECK_FRAMES:
+        return (f"only {position.check_frames} check frames (need {MIN_CHECK_FRAMES}: record "
+                "a longer held-out sequence, or pass --check BAG)")
+    lo, hi = CHECK_COVERAGE
+    bad = [f"{name} {res.check_coverage:.1%}" for name, res in
+           (("position", position), ("rotation", rotation))
+           if not lo <= res.check_coverage <= hi]
+    return "" if not bad else (f"{', '.join(bad)} of the check frames inside the 95% "
+                               f"ellipsoid, outside {lo:.0%}-{hi:.0%}")

@@ -18,7 +18,8 @@ from typing import Protocol
 
 import numpy as np
 
-from structpose_ros.bag.reader import PairingStats, read_frames
+from structpose_ros.bag.config import DEFAULT_SOURCE, BagSourceConfig
+from structpose_ros.bag.frames import FrameReport, read_frames
 from structpose_ros.core.camera import Rectifier, has_distortion
 from structpose_ros.core.covariance import (
     CovarianceScale,
@@ -29,7 +30,6 @@ from structpose_ros.core.geometry import pose_errors
 from structpose_ros.core.publish import PosePrediction, PublishDecision, decide
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation import metrics as mt
-from structpose_ros.msgs.topics import FrameTopics
 
 
 class Predictor(Protocol):
@@ -62,11 +62,18 @@ class FrameResult:
 
 def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
                covariance_scale: CovarianceScale, min_quality: float,
-               topics: FrameTopics | None = None, rectify_images: bool = False,
-               stats: PairingStats | None = None) -> Iterator[FrameResult]:
-    """:class:`FrameResult` of every frame of ``bag``, in bag order (default topics)."""
+               source: BagSourceConfig = DEFAULT_SOURCE, rectify_images: bool = False,
+               report: FrameReport | None = None, need_pose: bool = False
+               ) -> Iterator[FrameResult]:
+    """:class:`FrameResult` of every frame of ``bag``, in bag order.
+
+    Frames and ground truth come as :func:`~structpose_ros.bag.frames.read_frames` gives
+    them (depth is not read); a damaged bag gives the frames before the damage, noted in
+    ``report``. ``need_pose``: only frames with ground truth (an error without any).
+    """
     rectifier = Rectifier()
-    for frame in read_frames(bag, topics or FrameTopics(), stats):
+    for frame in read_frames(bag, source, report, need_pose=need_pose, depth="ignore",
+                             keep_damaged=True):
         rgb = frame.rgb
         if has_distortion(frame.D):
             if not rectify_images:
@@ -105,7 +112,12 @@ class Summary:
                 ("inside 95% ellipsoid (rotation)", f"{self.rotation_coverage_95:.1%} of "
                                                     "posed frames")]
         width = max(len(k) for k, _ in rows)
-        return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+        text = "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+        if self.frames == 0:
+            text += ("\n  (no frame has a ground-truth pose, so nothing is scored: give the "
+                     "pose source with --pose-topic TOPIC, or --tf-world-frame FRAME and "
+                     "--tf-camera-frame FRAME)")
+        return text
 
 
 def summarise(results: list[FrameResult], frames: RobotFrames) -> Summary:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from structpose_ros.msgs.types import CameraInfoLike, ImageLike
+from structpose_ros.msgs.types import CameraInfoLike, CompressedImageLike, ImageLike
 
 #: encoding -> (numpy dtype, channels), names as in sensor_msgs/image_encodings.hpp.
 ENCODINGS: dict[str, tuple[np.dtype[Any], int]] = {
@@ -42,6 +42,8 @@ INPUT_REASONS: dict[str, str] = {
                    "or CameraInfo's size differs from the image's",
     "distortion": "non-zero distortion and rectify is false, or a distortion model that "
                   "cannot be rectified",
+    "compressed": "a CompressedImage whose format is not jpeg or png (or compressedDepth "
+                  "png), or whose data does not decode",
 }
 
 
@@ -86,6 +88,20 @@ def check_image(msg: ImageLike, encodings: Collection[str] = COLOUR_ENCODINGS) -
     if length != step * height:
         raise FrameRejected("image_size", f"Image.data has {length} bytes, step {step} x "
                                           f"height {height} = {step * height} expected")
+
+
+def check_compressed(msg: CompressedImageLike) -> None:
+    """Refuse (FrameRejected ``compressed``) a colour CompressedImage that cannot decode.
+
+    The format must name jpeg or png (not compressedDepth) and the data must not be empty;
+    whether the bytes decode is known only when they are decoded.
+    """
+    fmt = str(msg.format).lower()
+    if "compresseddepth" in fmt or not any(k in fmt for k in ("jpeg", "jpg", "png")):
+        raise FrameRejected("compressed", f"CompressedImage.format {msg.format!r} is not a "
+                                          "jpeg or png colour image")
+    if _data_length(msg.data) == 0:
+        raise FrameRejected("compressed", "CompressedImage.data is empty")
 
 
 def check_camera_info(info: CameraInfoLike, width: int, height: int, frame_id: str

@@ -46,6 +46,15 @@ class Image:
 
 
 @dataclass
+class CompressedImage:
+    """sensor_msgs/msg/CompressedImage; ``format`` e.g. ``bgr8; jpeg compressed bgr8``."""
+
+    header: Header = field(default_factory=Header)
+    format: str = ""
+    data: bytes = b""
+
+
+@dataclass
 class RegionOfInterest:
     """sensor_msgs/msg/RegionOfInterest."""
 
@@ -156,6 +165,14 @@ class ImageLike(Protocol):
     encoding: str
     is_bigendian: int
     step: int
+    data: Any
+
+
+class CompressedImageLike(Protocol):
+    """``sensor_msgs/CompressedImage``: ``format`` as image_transport writes it."""
+
+    header: HeaderLike
+    format: str
     data: Any
 
 

@@ -22,6 +22,12 @@ QOS_CHOICES = {
                    "camera drivers offer)",
     "reliable": "reliable, keep last 10 (what rosbag2's player and structpose play offer)",
 }
+#: image_transport choices of the image subscription: name -> what it subscribes.
+TRANSPORT_CHOICES = {
+    "raw": "sensor_msgs/Image on image",
+    "compressed": "sensor_msgs/CompressedImage (jpeg or png) on <image>/compressed, the name "
+                  "image_transport gives it (remap image, not image/compressed)",
+}
 DEVICE_HELP = "auto (CUDA if available, else CPU) | cpu | cuda | cuda:N"
 
 
@@ -53,6 +59,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "pose. Empty: it carries the camera's pose."),
     ParamSpec("qos", "sensor_data", "QoS of the image and camera_info subscriptions: "
               + "; ".join(f"{k} = {v}" for k, v in QOS_CHOICES.items()) + ".", read_only=True),
+    ParamSpec("image_transport", "raw", "How images arrive: "
+              + "; ".join(f"{k} = {v}" for k, v in TRANSPORT_CHOICES.items()) + ".",
+              read_only=True),
     ParamSpec("min_quality", DEFAULT_MIN_QUALITY, "Frames whose quality (in [0, 1], "
               "mean weight x exp(-weighted RMS residual / 0.1 m)) lies below this publish no "
               "pose; they are counted as low_quality."),
@@ -93,6 +102,7 @@ class NodeConfig:
     scene_to_map: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     camera_to_base: tuple[float, ...] = ()
     qos: str = "sensor_data"
+    image_transport: str = "raw"
     min_quality: float = DEFAULT_MIN_QUALITY
     position_covariance_scale: float = 0.0
     rotation_covariance_scale: float = 0.0
@@ -198,6 +208,14 @@ def _qos(name: str, value: Any) -> str:
     return value
 
 
+def _transport(name: str, value: Any) -> str:
+    value = _string(name, value)
+    if value not in TRANSPORT_CHOICES:
+        raise ConfigError(f"parameter {name} must be one of {list(TRANSPORT_CHOICES)}, got "
+                          f"{value!r}")
+    return value
+
+
 def _unit(name: str, value: Any) -> float:
     value = _number(name, value)
     if not 0.0 <= value <= 1.0:
@@ -219,6 +237,7 @@ _CHECKS = {
     "scene_to_map": lambda n, v: _transform(n, v, allow_empty=False),
     "camera_to_base": lambda n, v: _transform(n, v, allow_empty=True),
     "qos": _qos,
+    "image_transport": _transport,
     "min_quality": _unit,
     "position_covariance_scale": _non_negative,
     "rotation_covariance_scale": _non_negative,

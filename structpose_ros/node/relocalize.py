@@ -7,7 +7,8 @@ the publish decision (:mod:`~structpose_ros.core.publish`), the message builders
 (:mod:`~structpose_ros.msgs.builders`), its parameters (:mod:`~structpose_ros.node.config`)
 and its buffer and counters (:mod:`~structpose_ros.node.runtime`).
 
-Subscribes (remap them): ``image`` (sensor_msgs/Image, rgb8/bgr8/rgba8/bgra8/mono8) and
+Subscribes (remap them): ``image`` (sensor_msgs/Image, rgb8/bgr8/rgba8/bgra8/mono8; with
+``image_transport`` compressed, ``<image>/compressed``: sensor_msgs/CompressedImage) and
 ``camera_info`` (sensor_msgs/CameraInfo; the latest one per frame_id is kept and matched to
 images by frame_id; its K goes to the model unchanged).
 
@@ -43,7 +44,7 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from structpose_ros.core.camera import (
     RECTIFIABLE,
@@ -65,12 +66,13 @@ from structpose_ros.msgs.checks import (
     INPUT_REASONS,
     FrameRejected,
     check_camera_info,
+    check_compressed,
     check_image,
 )
 from structpose_ros.msgs.debug_images import debug_images, debug_raw
-from structpose_ros.msgs.images import image_rgb
+from structpose_ros.msgs.images import colour_rgb, is_compressed
 from structpose_ros.msgs.stamps import stamp_to_ns
-from structpose_ros.msgs.types import ImageLike
+from structpose_ros.msgs.types import CompressedImageLike, ImageLike
 from structpose_ros.node import qos
 from structpose_ros.node.config import PARAMETERS, ConfigError, NodeConfig
 from structpose_ros.node.runtime import NewestFrameBuffer, NodeStats, ReasonThrottle
@@ -100,7 +102,7 @@ READY_TEXT = "relocalize ready"
 class _Job:
     """A frame that passed the cheap checks, waiting for the worker."""
 
-    image: ImageLike
+    image: ImageLike | CompressedImageLike
     K: np.ndarray
     D: np.ndarray
     distortion_model: str
@@ -156,7 +158,12 @@ class RelocalizeNode(Node):
         input_qos = qos.input_qos(self.config.qos)
         self.info_sub = self.create_subscription(CameraInfo, "camera_info", self._on_camera_info,
                                                  input_qos)
-        self.image_sub = self.create_subscription(Image, "image", self._on_image, input_qos)
+        if self.config.image_transport == "compressed":
+            topic = f"{self.resolve_topic_name('image')}/compressed"
+            self.image_sub = self.create_subscription(CompressedImage, topic, self._on_image,
+                                                      input_qos)
+        else:
+            self.image_sub = self.create_subscription(Image, "image", self._on_image, input_qos)
         self._worker = threading.Thread(target=self._work, name="relocalize-worker",
                                         daemon=True)
         self._worker.start()
@@ -194,12 +201,15 @@ class RelocalizeNode(Node):
                                       f"{frame_id!r}; {self.stats.rejected[err.reason]} "
                                       "refused for this reason so far]")
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, msg: Image | CompressedImage) -> None:
         now = time.monotonic()
         self.stats.count_received(now)
         frame_id = msg.header.frame_id
         try:
-            check_image(msg)
+            if is_compressed(msg):
+                check_compressed(msg)  # its size is known once decoded (in the worker)
+            else:
+                check_image(msg)
             if msg.header.stamp.sec < 0:
                 raise FrameRejected("image_size", f"Image.header.stamp.sec "
                                                   f"{msg.header.stamp.sec} is negative")
@@ -208,7 +218,9 @@ class RelocalizeNode(Node):
                 raise FrameRejected("no_camera_info", f"no CameraInfo with frame_id "
                                                       f"{frame_id!r} on "
                                                       f"{self.info_sub.topic_name} yet")
-            K, D, model = check_camera_info(info, msg.width, msg.height, frame_id)
+            width, height = (info.width, info.height) if is_compressed(msg) else \
+                (msg.width, msg.height)
+            K, D, model = check_camera_info(info, width, height, frame_id)
             if has_distortion(D):
                 if not self.config.rectify:
                     raise FrameRejected("distortion", f"CameraInfo.d {D.tolist()} is not zero "
@@ -219,7 +231,8 @@ class RelocalizeNode(Node):
         except FrameRejected as err:
             self._reject(err, frame_id)
             return
-        self._check_contract(K, int(msg.width), int(msg.height))
+        if not is_compressed(msg):
+            self._check_contract(K, int(msg.width), int(msg.height))
         if self._buffer.put(_Job(msg, K, D, model, now)):
             self.stats.count_dropped()
 
@@ -231,6 +244,16 @@ class RelocalizeNode(Node):
                                              self.config.intrinsics_tolerance)
         if self._mismatch and self.throttle.allow("camera_contract"):
             self.get_logger().warning(self._mismatch)
+
+    def _check_compressed_size(self, job: _Job, rgb: np.ndarray) -> None:
+        """A decoded CompressedImage against its CameraInfo's size, and the camera contract."""
+        h, w = rgb.shape[:2]
+        info = self._infos.get(job.image.header.frame_id)
+        size = (int(info.width), int(info.height)) if info is not None else (0, 0)
+        if size != (0, 0) and size != (w, h):
+            raise _Refused("camera_info", f"CameraInfo is {size[0]}x{size[1]} but the "
+                                          f"decoded image is {w}x{h}")
+        self._check_contract(job.K, w, h)
 
     # -- processing (worker thread) --------------------------------------------------------
     def _work(self) -> None:
@@ -254,7 +277,12 @@ class RelocalizeNode(Node):
         t_start = time.monotonic()
         stats.add_stage_time("wait", (t_start - job.arrival) * 1e3)
         stamp_ns = stamp_to_ns(image.header.stamp)
-        rgb = image_rgb(image)
+        try:
+            rgb = colour_rgb(image)
+        except FrameRejected as err:
+            raise _Refused(err.reason, str(err)) from None
+        if is_compressed(image):
+            self._check_compressed_size(job, rgb)
         if has_distortion(job.D):
             rgb = self._rectifier.rgb(rgb, job.K, job.D, job.distortion_model)
         t0 = time.perf_counter()

@@ -17,11 +17,11 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.executors import SingleThreadedExecutor
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from structpose_ros.msgs import topics as tp
 from structpose_ros.msgs.builders import camera_info
-from structpose_ros.msgs.images import numpy_to_image
+from structpose_ros.msgs.images import encode_compressed, numpy_to_image
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.node.qos import RELIABLE_10, reliable
 
@@ -35,14 +35,19 @@ class RelocalizeClient:
         image_topic / info_topic: where the node listens (after its remapping).
         debug: also subscribe to the debug images (which makes the node build them).
         queue_depth: depth of the output subscriptions.
+        transport: ``raw`` (Image on ``image_topic``) or ``compressed`` (CompressedImage on
+            ``<image_topic>/compressed``, as image_transport names it).
     """
 
     def __init__(self, node_name: str, image_topic: str, info_topic: str,
                  debug: bool = False, raw_debug: bool = False, queue_depth: int = 100,
-                 client_name: str = "relocalize_client") -> None:
+                 client_name: str = "relocalize_client", transport: str = "raw") -> None:
         self.node = rclpy.create_node(client_name)
         self.node_name = node_name
-        self.image_pub = self.node.create_publisher(Image, image_topic, RELIABLE_10)
+        self.transport = transport
+        self.image_pub = self.node.create_publisher(Image, image_topic, RELIABLE_10) \
+            if transport == "raw" else \
+            self.node.create_publisher(CompressedImage, f"{image_topic}/compressed", RELIABLE_10)
         self.info_pub = self.node.create_publisher(CameraInfo, info_topic, RELIABLE_10)
         self._cond = threading.Condition()
         self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
@@ -102,7 +107,16 @@ class RelocalizeClient:
 
     def send_image(self, rgb: np.ndarray, stamp_ns: int, frame_id: str,
                    encoding: str = "rgb8") -> float:
-        """Publish an image (rgb (H, W, 3) uint8, converted to ``encoding``); the send time."""
+        """Publish an image (rgb (H, W, 3) uint8, converted to ``encoding``); the send time.
+
+        With the compressed transport ``encoding`` is ``jpeg`` or ``png``.
+        """
+        if self.transport == "compressed":
+            msg = encode_compressed(rgb, encoding if encoding in ("jpeg", "png") else "png",
+                                    CompressedImage, stamp=stamp_ns, frame_id=frame_id)
+            t = time.monotonic()
+            self.image_pub.publish(msg)
+            return t
         arr = rgb
         if encoding == "bgr8":
             arr = np.ascontiguousarray(rgb[..., ::-1])

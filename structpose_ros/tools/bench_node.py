@@ -67,7 +67,7 @@ def _frames(args: argparse.Namespace, K_train: np.ndarray, train_size: tuple[int
 
     size = (args.width, args.height)
     if args.bag is not None:
-        from structpose_ros.bag.reader import read_frames
+        from structpose_ros.bag.frames import read_frames
 
         images: list[np.ndarray] = []
         K = np.eye(3)

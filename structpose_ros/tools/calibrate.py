@@ -13,9 +13,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from structpose_ros.bag.frames import FrameReport
 from structpose_ros.core.covariance import CHECKPOINT_KEY, CovarianceScale
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
-from structpose_ros.evaluation.calibration import collect, fit
+from structpose_ros.evaluation.calibration import (
+    CHECK_COVERAGE,
+    MIN_CHECK_FRAMES,
+    CalibrationData,
+    check_problem,
+    collect,
+    fit,
+)
+from structpose_ros.evaluation.replay import Predictor
+from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 
 
 def write_scale(checkpoint_path: Path, scale: CovarianceScale, provenance: dict[str, Any]) -> None:
@@ -27,7 +37,7 @@ def write_scale(checkpoint_path: Path, scale: CovarianceScale, provenance: dict[
     extra[CHECKPOINT_KEY] = {"position": float(scale.position),
                              "rotation": float(scale.rotation)}
     extra["covariance_calibration"] = provenance
-    save_checkpoint(checkpoint_path, ckpt.build_network(), ckpt.camera, extra)
+    save_checkpoint(checkpoint_path, ckpt.build_network(), ckpt.camera, extra, half=ckpt.half)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,31 +49,55 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-quality", type=float, default=DEFAULT_MIN_QUALITY)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--write", action="store_true",
-                        help="store the factors in the checkpoint's extra.covariance_scale")
+                        help="store the factors in the checkpoint's extra.covariance_scale "
+                             f"(only when at least {MIN_CHECK_FRAMES} check frames hold "
+                             f"{CHECK_COVERAGE[0]:.0%}-{CHECK_COVERAGE[1]:.0%} inside the 95% "
+                             "ellipsoid)")
+    add_bag_arguments(parser)
+
+
+def _collect(args: argparse.Namespace, relocalizer: Predictor
+             ) -> tuple[CalibrationData, CalibrationData]:
+    source = bag_config_from_args(args)
+    report = FrameReport()
+    data = collect(relocalizer, args.bags, args.min_quality, source, report)
+    print("\n".join(report.lines()), file=sys.stderr)
+    if args.check:
+        check_report = FrameReport()
+        check = collect(relocalizer, args.check, args.min_quality, source, check_report)
+        print("\n".join(check_report.lines()), file=sys.stderr)
+        return data, check
+    half = len(data) // 2
+    return data.part(slice(0, half)), data.part(slice(half, None))
 
 
 def run(args: argparse.Namespace) -> int:
-    """Fit, report, optionally write."""
+    """Fit, report, write when asked and the check frames hold; 1 otherwise."""
+    from structpose_ros.bag.reader import BagError
+    from structpose_ros.model.checkpoint import CheckpointError
     from structpose_ros.model.relocalizer import Relocalizer
 
-    relocalizer = Relocalizer(args.checkpoint, args.device)
-    data = collect(relocalizer, args.bags, args.min_quality)
-    if args.check:
-        fit_data, check_data = data, collect(relocalizer, args.check, args.min_quality)
-    else:
-        half = len(data) // 2
-        fit_data, check_data = data.part(slice(0, half)), data.part(slice(half, None))
+    try:
+        relocalizer = Relocalizer(args.checkpoint, args.device)
+        fit_data, check_data = _collect(args, relocalizer)
+    except (BagError, CheckpointError, ValueError) as err:
+        print(f"structpose calibrate: {err}", file=sys.stderr)
+        return 1
     if len(fit_data) < 10 or len(check_data) < 1:
         print(f"structpose calibrate: only {len(fit_data)} frames to fit on and "
-              f"{len(check_data)} to check (need 10 and 1) with quality >= "
-              f"{args.min_quality:g}: the model is too weak for that min_quality",
-              file=sys.stderr)
+              f"{len(check_data)} to check (need 10 and 1) with a ground-truth pose and "
+              f"quality >= {args.min_quality:g}", file=sys.stderr)
         return 1
     pos, rot = fit(fit_data, check_data)
     for name, res in (("position", pos), ("rotation", rot)):
         print(f"{name} covariance scale {res.scale:.4g}: the 95% ellipsoid holds "
               f"{res.fit_coverage:.1%} of {res.fit_frames} fit frames and "
               f"{res.check_coverage:.1%} of {res.check_frames} check frames")
+    problem = check_problem(pos, rot)
+    if problem:
+        print(f"structpose calibrate: the factors do not hold on the check frames: {problem}; "
+              "nothing written", file=sys.stderr)
+        return 1
     if args.write:
         scale = CovarianceScale(pos.scale, rot.scale)
         write_scale(args.checkpoint, scale, {

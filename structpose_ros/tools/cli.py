@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from structpose_ros.core.environment import prepare_process
 
+#: Set to show the traceback of an unexpected error instead of its one-line summary.
+DEBUG_VARIABLE = "STRUCTPOSE_DEBUG"
 #: name -> (module, one-line help). Nested commands ("bench latency") use a space.
 COMMANDS: dict[str, tuple[str, str]] = {
     "make-scene": ("structpose_ros.tools.make_scene",
@@ -76,7 +79,16 @@ def main(argv: list[str] | None = None) -> int:
     sub = argparse.ArgumentParser(prog=f"structpose {name}", description=text)
     module.add_arguments(sub)
     args = sub.parse_args(rest)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as err:  # noqa: BLE001 - the last line of defence: one line, no traceback
+        if os.environ.get(DEBUG_VARIABLE):
+            raise
+        print(f"structpose {name}: {type(err).__name__}: {err} (an unexpected error; set "
+              f"{DEBUG_VARIABLE}=1 for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

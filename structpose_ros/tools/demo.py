@@ -280,16 +280,18 @@ def run(args: argparse.Namespace) -> int:
                       str(args.min_quality))
     print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
     if subprocess.run(cmd).returncode != 0:
-        print(f"(too few held-out frames reach min_quality {args.min_quality:g}; calibrating "
-              "on all of them instead)", flush=True)
-        _run(cmd[:-1] + ["0"])
+        print(f"(calibration at min_quality {args.min_quality:g} refused, see above; trying "
+              "on all held-out frames)", flush=True)
+        if subprocess.run(cmd[:-1] + ["0"]).returncode != 0:
+            print("(calibration refused again: the node publishes with the built-in "
+                  "covariance scales)", flush=True)
 
     _step(5, f"relocalize node + structpose play {test_bag.name} over DDS + recorder")
     played, node_log = _record_node_run(args, model, test_bag, out, env)
     node_bag = out / "node_run.mcap"
 
     _step(6, "offline replay of the same bag, compared with the node")
-    from structpose_ros.bag.reader import read_frames
+    from structpose_ros.bag.frames import read_frames
     from structpose_ros.evaluation.replay import summarise
     from structpose_ros.node.config import NodeConfig
 

@@ -81,10 +81,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         estimator = build_estimator(args.checkpoint, args.method, args.uniform_weights,
                                     args.device, args.pnp_threshold_px)
-        source = FrameSource(args.source, source_config_from_args(args))
+        source = FrameSource(args.source, source_config_from_args(args, depth="expected"))
         print(f"structpose evaluate: {estimator.name} on {source.describe()}")
         result = evaluate(estimator, source, progress=not args.no_progress,
                           uniform_weights=args.uniform_weights)
+        print("\n".join(source.report_lines()))
         variant = "-uniform" if args.uniform_weights else ("-pnp" if args.method == "pnp" else "")
         out = args.out or (args.checkpoint.resolve().parent
                            / f"eval-{args.source.resolve().stem}{variant}")

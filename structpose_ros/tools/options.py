@@ -11,7 +11,7 @@ import argparse
 from dataclasses import fields
 from typing import Any
 
-from structpose_ros.bag.poses import BagSourceConfig
+from structpose_ros.bag.config import BagSourceConfig
 from structpose_ros.training.config import (
     PROFILES,
     ConfigError,
@@ -22,41 +22,67 @@ from structpose_ros.training.config import (
 from structpose_ros.training.sources import SourceConfig
 
 
+def add_bag_arguments(parser: argparse.ArgumentParser, poses: bool = True) -> None:
+    """Flags of :class:`~structpose_ros.bag.config.BagSourceConfig`, the same in every command.
+
+    ``poses`` False leaves out the pose-source flags (for commands that publish, not score).
+    """
+    d = BagSourceConfig()
+    group = parser.add_argument_group("bag topics (defaults: the bags 'structpose convert' "
+                                      "writes)")
+    group.add_argument("--image-topic", default=d.image_topic,
+                       help="colour image: sensor_msgs/Image or CompressedImage (jpeg, png); "
+                            "<topic>/compressed is used when the bag has only that")
+    group.add_argument("--camera-info-topic", default=d.camera_info_topic,
+                       help="CameraInfo of the colour camera (latest at or before each image)")
+    group.add_argument("--depth-topic", default=d.depth_topic,
+                       help="depth registered to the colour camera: 16UC1 mm, 32FC1 m or "
+                            "compressedDepth ('' for none)")
+    group.add_argument("--depth-tolerance-s", type=float, default=d.depth_tolerance_s,
+                       help="largest colour-depth stamp difference paired (default "
+                            f"{d.depth_tolerance_s:g} s); each depth image is used once")
+    if not poses:
+        return
+    group.add_argument("--pose-topic", default=d.pose_topic,
+                       help="camera pose topic (PoseStamped, PoseWithCovarianceStamped or "
+                            "Odometry), unless --tf-world-frame is given")
+    group.add_argument("--tf-world-frame", default="",
+                       help="take the camera pose from /tf + /tf_static relative to this "
+                            "frame (e.g. map)")
+    group.add_argument("--tf-camera-frame", default="",
+                       help="camera frame for the tf lookup (default: the image frame_id)")
+    group.add_argument("--max-pose-gap-s", type=float, default=d.max_pose_gap_s,
+                       help="longest gap between pose samples to interpolate across "
+                            f"(default {d.max_pose_gap_s:g} s)")
+
+
+def bag_config_from_args(args: argparse.Namespace) -> BagSourceConfig:
+    """The :class:`BagSourceConfig` of the flags of :func:`add_bag_arguments`."""
+    d = BagSourceConfig()
+    return BagSourceConfig(
+        image_topic=args.image_topic, camera_info_topic=args.camera_info_topic,
+        depth_topic=args.depth_topic, depth_tolerance_s=args.depth_tolerance_s,
+        pose_topic=getattr(args, "pose_topic", d.pose_topic),
+        tf_world_frame=getattr(args, "tf_world_frame", ""),
+        tf_camera_frame=getattr(args, "tf_camera_frame", ""),
+        max_pose_gap_s=getattr(args, "max_pose_gap_s", d.max_pose_gap_s))
+
+
 def add_source_arguments(parser: argparse.ArgumentParser, split_default: str = "train"
                          ) -> None:
     """Flags choosing frames of a scene folder or bag (shared by train and evaluate)."""
-    d = BagSourceConfig()
     group = parser.add_argument_group("frames (scene folder or bag)")
     group.add_argument("--split", choices=("train", "test", "all"), default=split_default,
                        help=f"scene folders: which split's sequences (default {split_default})")
     group.add_argument("--frame-step", type=int, default=1, help="use every n-th frame")
     group.add_argument("--max-frames", type=int, default=0, help="at most this many frames")
-    group.add_argument("--image-topic", default=d.image_topic, help="bags: colour image topic")
-    group.add_argument("--camera-info-topic", default=d.camera_info_topic,
-                       help="bags: CameraInfo topic of the colour image")
-    group.add_argument("--depth-topic", default=d.depth_topic,
-                       help="bags: depth registered to the colour image ('' for none)")
-    group.add_argument("--pose-topic", default=d.pose_topic,
-                       help="bags: camera pose topic (PoseStamped, PoseWithCovarianceStamped or "
-                            "Odometry), unless --tf-world-frame is given")
-    group.add_argument("--tf-world-frame", default="",
-                       help="bags: take the camera pose from /tf + /tf_static relative to this "
-                            "frame (e.g. map)")
-    group.add_argument("--tf-camera-frame", default="",
-                       help="bags: camera frame for the tf lookup (default: the image frame_id)")
-    group.add_argument("--max-pose-gap-s", type=float, default=d.max_pose_gap_s,
-                       help="bags: longest gap between pose samples to interpolate across")
+    add_bag_arguments(parser)
 
 
-def source_config_from_args(args: argparse.Namespace) -> SourceConfig:
+def source_config_from_args(args: argparse.Namespace, depth: str = "required") -> SourceConfig:
     """The :class:`SourceConfig` of the flags of :func:`add_source_arguments`."""
-    bag = BagSourceConfig(image_topic=args.image_topic, camera_info_topic=args.camera_info_topic,
-                          depth_topic=args.depth_topic, pose_topic=args.pose_topic,
-                          tf_world_frame=args.tf_world_frame,
-                          tf_camera_frame=args.tf_camera_frame,
-                          max_pose_gap_s=args.max_pose_gap_s)
     return SourceConfig(split=args.split, frame_step=args.frame_step,
-                        max_frames=args.max_frames, bag=bag)
+                        max_frames=args.max_frames, bag=bag_config_from_args(args), depth=depth)
 
 
 def _flag(name: str) -> str:

@@ -1,12 +1,15 @@
 """``structpose play BAG``: publish a bag's messages over ROS with their recorded timing.
 
-For rigs without rosbag2. Each topic is published with its recorded type (the generated
-rclpy message class named by the bag's schema, e.g. ``sensor_msgs/msg/Image`` ->
-``sensor_msgs.msg.Image``), reliable with keep-last 10 as ``ros2 bag play`` does by
-default, and the recorded CDR bytes are sent unchanged (no decode / re-encode), so header
-stamps are the recorded ones. Message ``i`` goes out at ``start + (t_i - t_0) / rate`` of
-the wall clock, ``t`` being MCAP log times; a publisher that falls behind sends at once and
-never skips. ``--clock`` also publishes ``/clock`` (rosgraph_msgs/Clock) with the bag time.
+For rigs without rosbag2; the bag is MCAP or sqlite3, a file or a rosbag2 folder. Each
+topic is published with its recorded type (the generated rclpy message class named by the
+bag's schema, e.g. ``sensor_msgs/msg/Image`` -> ``sensor_msgs.msg.Image``), reliable with
+keep-last 10 as ``ros2 bag play`` does by default, and the recorded CDR bytes are sent
+unchanged (no decode / re-encode), so header stamps are the recorded ones. Topics whose
+type is not installed here are skipped, named and counted. Message ``i`` goes out at
+``start + (t_i - t_0) / rate`` of the wall clock, ``t`` being log times; a publisher that
+falls behind sends at once and never skips. ``--clock`` also publishes ``/clock``
+(rosgraph_msgs/Clock) with the bag time. MCAP chunks are CRC-checked before any of their
+messages is sent: a damaged chunk ends playback with an error naming the file and offset.
 """
 
 from __future__ import annotations
@@ -15,11 +18,11 @@ import argparse
 import importlib
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from structpose_ros.bag.reader import BagError, bag_topics, iter_raw
+from structpose_ros.bag.reader import BagError, TopicInfo, bag_topics, iter_raw
 from structpose_ros.msgs import topics as tp
 from structpose_ros.msgs.stamps import fill_stamp
 
@@ -59,6 +62,9 @@ class PlayStats:
     sent: dict[str, int]
     loops: int
     max_lag_s: float
+    #: Topics not played because their message type is not installed here: topic -> (type,
+    #: messages).
+    skipped: dict[str, tuple[str, int]] = field(default_factory=dict)
 
 
 def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
@@ -88,12 +94,13 @@ def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
         raise PlayError(f"{path}: no topic {missing}; it has {[t.name for t in available]}")
     if not chosen:
         raise PlayError(f"{path}: no CDR topics to play")
+    classes, skipped = _installed(chosen, topics is not None)
+    chosen = [t for t in chosen if t.name in classes]
     own = node is None
     node = node or rclpy.create_node("structpose_player")
     qos = RELIABLE_10
     try:
-        pubs = {t.name: node.create_publisher(message_class(t.type), t.name, qos)
-                for t in chosen}
+        pubs = {t.name: node.create_publisher(classes[t.name], t.name, qos) for t in chosen}
         clock_pub = node.create_publisher(Clock, tp.CLOCK_TOPIC, qos) if clock_hz else None
         waitable = dict(pubs, **({tp.CLOCK_TOPIC: clock_pub} if clock_pub is not None else {}))
         _wait_for_subscribers(node, waitable, wait_for or [], wait_timeout)
@@ -130,10 +137,30 @@ def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
             if not loop:
                 break
         _wait_for_acks(pubs.values(), ACK_TIMEOUT_S)
-        return PlayStats(sent, loops, max_lag)
+        return PlayStats(sent, loops, max_lag, skipped)
     finally:
         if own:
             node.destroy_node()
+
+
+def _installed(chosen: list[TopicInfo], named: bool
+               ) -> tuple[dict[str, type], dict[str, tuple[str, int]]]:
+    """Message classes of the topics whose types are installed; the others, skipped.
+
+    A topic named on the command line (``named``) whose type is missing is an error.
+    """
+    classes, skipped = {}, {}
+    for t in chosen:
+        try:
+            classes[t.name] = message_class(t.type)
+        except PlayError:
+            if named:
+                raise
+            skipped[t.name] = (t.type, t.count)
+    if not classes:
+        raise PlayError(f"none of the message types {sorted({t.type for t in chosen})} is "
+                        "installed here")
+    return classes, skipped
 
 
 def _wait_for_acks(pubs: Any, timeout_s: float) -> None:
@@ -174,7 +201,9 @@ def _wait_for_subscribers(node: Any, pubs: dict[str, Any], wait_for: list[str],
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``structpose play``."""
-    parser.add_argument("bag", type=Path, help="MCAP bag (e.g. from 'structpose convert')")
+    parser.add_argument("bag", type=Path,
+                        help="bag: .mcap or .db3 file, or rosbag2 folder (the CDR bytes are "
+                             "sent as recorded; chunk CRCs are checked)")
     parser.add_argument("--rate", type=float, default=1.0,
                         help="playback speed factor (default 1: the recorded timing)")
     parser.add_argument("--clock", type=float, nargs="?", const=DEFAULT_CLOCK_HZ,
@@ -204,6 +233,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"played {sum(stats.sent.values())} messages "
               f"({', '.join(f'{k}: {v}' for k, v in stats.sent.items())}); at most "
               f"{stats.max_lag_s * 1e3:.1f} ms behind schedule", file=sys.stderr)
+        if stats.skipped:
+            print(f"skipped {sum(n for _, n in stats.skipped.values())} messages of "
+                  f"{len(stats.skipped)} topics whose message types are not installed here: "
+                  + ", ".join(f"{k} ({kind}, {n} messages)"
+                              for k, (kind, n) in stats.skipped.items()), file=sys.stderr)
         return 0
     except (PlayError, BagError) as err:
         print(f"structpose play: {err}", file=sys.stderr)

@@ -32,6 +32,7 @@ from structpose_ros.msgs.builders import (
 )
 from structpose_ros.msgs.debug_images import debug_images
 from structpose_ros.node.config import NodeConfig
+from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 
 #: Output topic prefix, as the node's private namespace when it runs as /relocalize.
 PREFIX = f"/{tp.NODE_NAME}"
@@ -88,9 +89,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-frame", default="map")
     parser.add_argument("--rectify", action="store_true",
                         help="undistort frames with non-zero distortion (else skipped)")
-    parser.add_argument("--image-topic", default=tp.IMAGE_TOPIC)
-    parser.add_argument("--camera-info-topic", default=tp.CAMERA_INFO_TOPIC)
     parser.add_argument("--no-debug", action="store_true", help="do not write debug images")
+    add_bag_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> NodeConfig:
@@ -111,11 +111,11 @@ def run(args: argparse.Namespace) -> int:
     """Replay, write OUT.mcap, print the summary; 1 for unusable input."""
     from tqdm import tqdm
 
+    from structpose_ros.bag.frames import FrameReport
     from structpose_ros.bag.reader import BagError
     from structpose_ros.core.covariance import resolve_covariance_scale
     from structpose_ros.model.checkpoint import CheckpointError
     from structpose_ros.model.relocalizer import Relocalizer
-    from structpose_ros.msgs.topics import FrameTopics
     from structpose_ros.node.config import ConfigError
 
     try:
@@ -129,24 +129,34 @@ def run(args: argparse.Namespace) -> int:
                                              config.rotation_covariance_scale,
                                              relocalizer.checkpoint.extra)
     print(f"covariance scales: {source}", file=sys.stderr)
-    topics = FrameTopics(image=args.image_topic, camera_info=args.camera_info_topic)
     debug = not args.no_debug
     results = []
-    writer = open_output(args.out, debug)
+    report = FrameReport()
+    try:
+        writer = open_output(args.out, debug)
+    except (OSError, BagError) as err:
+        print(f"structpose replay: cannot write {args.out}: {err}", file=sys.stderr)
+        return 1
     try:
         for result in tqdm(run_frames(relocalizer, args.bag, frames, scale, config.min_quality,
-                                      topics, config.rectify),
+                                      bag_config_from_args(args), config.rectify, report),
                            desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
             write_result(writer, result, config, frames, debug)
             result.prediction = None  # keep memory flat: the summary needs poses only
             results.append(result)
-    except BagError as err:
+    except (BagError, ValueError) as err:
         writer.abort()
         print(f"structpose replay: {err}", file=sys.stderr)
         return 1
     except BaseException:
         writer.abort()
         raise
+    print("\n".join(report.lines()), file=sys.stderr)
+    if report.damage and not results:
+        writer.abort()
+        print(f"structpose replay: {report.damage[-1]}: no frame could be read before the "
+              f"damage; nothing written", file=sys.stderr)
+        return 1
     writer.close()
     print(f"wrote {args.out}")
     print(summarise(results, frames).table())

@@ -18,6 +18,7 @@ from typing import Any
 import yaml
 
 SCHEDULES = ("constant", "step", "cosine")
+STORAGES = ("float16", "float32")
 
 
 class ConfigError(ValueError):
@@ -82,8 +83,14 @@ class TrainConfig:
     #: Apply the shift augmentation in stage 2 as well.
     shift_stage2: bool = True
     # -- bookkeeping --------------------------------------------------------------------------
-    #: Epoch checkpoints (with optimiser state) kept in OUT_DIR/checkpoints (0: all).
+    #: Epoch checkpoints (with optimiser state, for --resume) kept in OUT_DIR/checkpoints
+    #: (0: all; each is about 3x model.pt).
     keep_checkpoints: int = 2
+    #: Also write geometry.pt, the network after stage 1 (the "without pose stage" ablation).
+    save_geometry_model: bool = False
+    #: How model.pt stores the large weight tensors: float16 (half the file; poses within
+    #: a fraction of a millimetre) or float32 (exact).
+    model_storage: str = "float16"
     #: Prepare every training frame once and keep it in memory (needed for bags); False reads
     #: scene folders frame by frame each epoch (for scenes too large for memory).
     cache_frames: bool = True
@@ -97,6 +104,9 @@ class TrainConfig:
             if getattr(self, name) not in SCHEDULES:
                 raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
                                   f"got {getattr(self, name)!r}")
+        if self.model_storage not in STORAGES:
+            raise ConfigError(f"TrainConfig.model_storage must be one of {STORAGES}, got "
+                              f"{self.model_storage!r}")
 
     def _check_sizes(self) -> None:
         for name in ("input_width", "input_height"):

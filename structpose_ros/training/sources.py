@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from structpose_ros.bag.poses import BagReadStats, BagSourceConfig, iter_bag_frames
-from structpose_ros.bag.reader import BagError, BagFrame, find_bags
+from structpose_ros.bag.config import BagSourceConfig
+from structpose_ros.bag.frames import BagFrame, FrameReport, read_frames
+from structpose_ros.bag.reader import BagError, find_bags
 from structpose_ros.core.camera import CameraError, Rectifier, has_distortion
 from structpose_ros.datasets.sevenscenes import SPLIT_FILES, SevenScenesScene
 
@@ -62,12 +63,17 @@ class SourceConfig:
         frame_step: keep every n-th frame (1 = all).
         max_frames: stop after this many kept frames (0 = no limit).
         bag: topics and pose source of bags.
+        depth: bags: how depth is used (:data:`structpose_ros.bag.frames.DEPTH_USES`):
+            training requires it; evaluation expects the named topic to exist.
+        keep_damaged: bags: use the frames before the damage of a damaged bag (reported).
     """
 
     split: str = "train"
     frame_step: int = 1
     max_frames: int = 0
     bag: BagSourceConfig = field(default_factory=BagSourceConfig)
+    depth: str = "required"
+    keep_damaged: bool = True
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "test", "all"):
@@ -95,7 +101,7 @@ class FrameSource:
         self.path = Path(path)
         self.config = config or SourceConfig()
         self.need_pose = need_pose
-        self.bag_stats = BagReadStats()
+        self.report = FrameReport()
         self._rectifier = Rectifier()
         if is_scene_folder(self.path):
             self.kind = "scene"
@@ -112,6 +118,9 @@ class FrameSource:
                 self.bags = find_bags(self.path)
             except BagError as err:
                 raise SourceError(str(err)) from None
+        if self.report.damage and not self.report.frames:
+            raise SourceError(f"{self.report.damage[-1]}: no frame could be read before the "
+                              "damage")
             self.indices = []
 
     @property
@@ -132,6 +141,10 @@ class FrameSource:
         return (f"bag(s) {', '.join(str(b) for b in self.bags)}, poses from "
                 f"{self.config.bag.describe()}")
 
+    def report_lines(self) -> list[str]:
+        """What reading bags found, paired and dropped (nothing for scene folders)."""
+        return [] if self.kind == "scene" else self.report.lines()
+
     def get(self, i: int) -> SourceFrame:
         """Frame ``i`` of a scene folder (in split order after ``frame_step``)."""
         assert self.scene is not None
@@ -147,16 +160,20 @@ class FrameSource:
             return
         kept = 0
         for bag in self.bags:
-            for n, (frame, pose) in enumerate(iter_bag_frames(bag, self.config.bag,
-                                                              self.need_pose, self.bag_stats)):
-                if n % self.config.frame_step:
-                    continue
-                yield self._from_bag(bag, frame, pose)
-                kept += 1
-                if self.config.max_frames and kept >= self.config.max_frames:
-                    return
+            try:
+                frames = read_frames(bag, self.config.bag, self.report, self.need_pose,
+                                     self.config.depth, self.config.keep_damaged)
+                for n, frame in enumerate(frames):
+                    if n % self.config.frame_step:
+                        continue
+                    yield self._from_bag(bag, frame)
+                    kept += 1
+                    if self.config.max_frames and kept >= self.config.max_frames:
+                        return
+            except BagError as err:
+                raise SourceError(str(err)) from None
 
-    def _from_bag(self, bag: Path, frame: BagFrame, pose: np.ndarray | None) -> SourceFrame:
+    def _from_bag(self, bag: Path, frame: BagFrame) -> SourceFrame:
         rgb, depth = frame.rgb, frame.depth_m
         if has_distortion(frame.D):
             try:
@@ -166,6 +183,6 @@ class FrameSource:
                                                   frame.distortion_model)
             except CameraError as err:
                 raise SourceError(f"{bag}: {frame.frame_id}: {err}") from None
-        return SourceFrame(rgb=rgb, depth_m=depth, pose_cam_to_world=pose,
+        return SourceFrame(rgb=rgb, depth_m=depth, pose_cam_to_world=frame.pose_cam_to_world,
                            K=np.asarray(frame.K, dtype=np.float64),
                            name=f"{bag.stem}@{frame.stamp_ns}", stamp_ns=frame.stamp_ns)

@@ -109,7 +109,7 @@ class TrainResult:
 
     out_dir: Path
     model_path: Path
-    geometry_path: Path
+    geometry_path: Path | None  # None unless save_geometry_model
     epochs: dict[int, int] = field(default_factory=dict)   # stage -> epochs run
     seconds: dict[int, float] = field(default_factory=dict)  # stage -> wall clock
 
@@ -251,7 +251,8 @@ class Trainer:
                                                                 epochs.items()},
                                       "config": self.config.to_dict(),
                                       "data": self.data.fingerprint, **self._summary()}}
-        return save_checkpoint(path, net, self.camera, extra=extra)
+        return save_checkpoint(path, net, self.camera, extra=extra,
+                               half=self.config.model_storage == "float16")
 
     def _resume_state(self, net: StructPoseNet) -> dict[str, Any] | None:
         found = self._checkpoints()
@@ -300,7 +301,7 @@ class Trainer:
         if state is not None:
             elapsed.update({int(k): v for k, v in state["elapsed_s"].items()})
         result = TrainResult(self.out_dir, self.out_dir / "model.pt",
-                             self.out_dir / "geometry.pt")
+                             self.out_dir / "geometry.pt" if cfg.save_geometry_model else None)
         if state is not None:
             set_rng_state(state["rng"])
             result.epochs.update({int(k): v for k, v in state.get("epochs_run", {}).items()})
@@ -316,12 +317,12 @@ class Trainer:
                 opt.load_state_dict(opt_state)
             self._run_stage(net, opt, stage, start, epochs, elapsed, steps_log, epochs_log,
                             result.epochs)
-            if stage == 1:
+            if stage == 1 and result.geometry_path is not None:
                 self._save_model(net, result.geometry_path, 1, result.epochs)
         result.seconds = dict(elapsed)
         self._save_model(net, result.model_path, 2, result.epochs)
-        self.log(f"model written to {result.model_path} (geometry stage only: "
-                 f"{result.geometry_path})")
+        self.log(f"model written to {result.model_path}" + (
+            f" (geometry stage only: {result.geometry_path})" if result.geometry_path else ""))
         return result
 
     def _stage_done(self, state: dict[str, Any] | None, stage: int, net: StructPoseNet,
@@ -330,7 +331,7 @@ class Trainer:
         if state is None or not (stage < state["stage"] or (
                 stage == state["stage"] and state["stage_complete"])):
             return False
-        if stage == 1 and not result.geometry_path.is_file():
+        if stage == 1 and result.geometry_path is not None and not result.geometry_path.is_file():
             if state["stage"] == 1:
                 self._save_model(net, result.geometry_path, 1, result.epochs)
             else:
