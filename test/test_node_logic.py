@@ -42,7 +42,7 @@ CAMERA = CameraModel(K_TRAIN, 160, 120)
 # -- parameters ---------------------------------------------------------------------------
 def test_config_yaml_documents_every_parameter_with_its_default():
     text = (REPO / "config" / "relocalize.yaml").read_text()
-    assert text == parameters_yaml(), "regenerate config/relocalize.yaml from node_config"
+    assert text == parameters_yaml(), "regenerate config/relocalize.yaml (node/config.py)"
     params = yaml.safe_load(text)["/**/relocalize"]["ros__parameters"]
     assert list(params) == [p.name for p in PARAMETERS]
     lines = text.splitlines()

@@ -1,7 +1,7 @@
 """The node's work offline: a checkpoint over every frame of a bag, without a ROS graph.
 
 :func:`run_frames` runs :class:`~structpose_ros.model.relocalizer.Relocalizer` over the frames
-of a bag (as :func:`~structpose_ros.bag.reader.read_frames` pairs them) and decides for each,
+of a bag (as :func:`~structpose_ros.bag.frames.read_frames` pairs them) and decides for each,
 with the node's own :func:`~structpose_ros.core.publish.decide`, what the node would publish,
 so a frame replayed here and one sent through the node give the same pose.
 :func:`summarise` scores the published poses against the bag's ground truth.

@@ -5,9 +5,9 @@
 * a scene folder in the 7-Scenes layout (``TrainSplit.txt`` / ``TestSplit.txt`` / ``seq-*``):
   read with :class:`structpose_ros.datasets.sevenscenes.SevenScenesScene` and its ``scene.yaml``;
   ``split`` picks the sequences;
-* an MCAP bag (``.mcap`` file) or a folder holding ``.mcap`` files (all of them, sorted by
-  name): read with :mod:`structpose_ros.bag.poses`; a bag is one recording, so
-  ``split`` does not apply to it.
+* a bag (``.mcap`` or ``.db3`` file, or a rosbag2 folder) or a folder of bags (each a
+  recording, sorted by name): read with :func:`structpose_ros.bag.frames.read_frames`, whose
+  report :meth:`FrameSource.report_lines` gives; ``split`` does not apply to bags.
 
 Every frame comes as a :class:`SourceFrame`: colour image, depth registered to it (NaN =
 invalid), intrinsics and camera-to-world pose, all of the colour camera, undistorted when
