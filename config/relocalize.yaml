@@ -26,6 +26,11 @@
     # sensor_msgs/CompressedImage (jpeg or png) on <image>/compressed, the name image_transport
     # gives it (remap image, not image/compressed). (read-only)
     image_transport: raw
+    # Pose solver: '' = the checkpoint's (chosen on validation frames when it was trained;
+    # kabsch for checkpoints that store none); kabsch = one weighted Kabsch alignment (the
+    # paper); robust = Kabsch then Cauchy re-weighted steps (structpose_ros.model.solver). The
+    # covariance factors are the checkpoint's for that solver. (read-only)
+    solver: ''
     # Frames whose quality (in [0, 1], mean weight x exp(-weighted RMS residual / 0.1 m)) lies
     # below this publish no pose; they are counted as low_quality.
     min_quality: 0.1

@@ -23,6 +23,11 @@ paper:
   stage2_lr_other: 1.0e-06
   stage2_schedule: constant
   stage2_time_budget_s: 0.0
+  solver: kabsch
+  solver_iterations: 3
+  solver_scale_m: 0.05
+  solver_depth_prior: .inf
+  stage2_through_solver: false
   weight_decay: 0.0
   grad_clip_norm: 0.0
   cosine_floor: 0.01
@@ -31,6 +36,8 @@ paper:
   jitter_saturation: 0.0
   shift_max_px: 0
   shift_stage2: true
+  rotate_probability: 0.5
+  rotate_max_deg: 0.0
   keep_checkpoints: 2
   save_geometry_model: false
   model_storage: float16
@@ -56,6 +63,11 @@ cpu:
   stage2_lr_other: 1.0e-06
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
+  solver: kabsch
+  solver_iterations: 3
+  solver_scale_m: 0.05
+  solver_depth_prior: .inf
+  stage2_through_solver: false
   weight_decay: 0.0
   grad_clip_norm: 0.0
   cosine_floor: 0.01
@@ -64,6 +76,8 @@ cpu:
   jitter_saturation: 0.3
   shift_max_px: 24
   shift_stage2: true
+  rotate_probability: 0.5
+  rotate_max_deg: 0.0
   keep_checkpoints: 2
   save_geometry_model: false
   model_storage: float16
@@ -89,6 +103,11 @@ demo:
   stage2_lr_other: 1.0e-06
   stage2_schedule: cosine
   stage2_time_budget_s: 180.0
+  solver: kabsch
+  solver_iterations: 3
+  solver_scale_m: 0.05
+  solver_depth_prior: .inf
+  stage2_through_solver: false
   weight_decay: 0.0
   grad_clip_norm: 0.0
   cosine_floor: 0.01
@@ -97,6 +116,8 @@ demo:
   jitter_saturation: 0.3
   shift_max_px: 24
   shift_stage2: true
+  rotate_probability: 0.5
+  rotate_max_deg: 0.0
   keep_checkpoints: 2
   save_geometry_model: false
   model_storage: float16

@@ -40,9 +40,10 @@ def test_predict_on_resized_image_gives_same_pose_as_original(tiny_checkpoint):
     # The geometry of predict (rays from K_input, weighted Kabsch) recovers the exact pose
     # from exact points, from either image's K.
     for K_in in (K_in_native, K_in_half):
-        R, t, ok = align(_synthetic_output(K_in, pose, reloc.input_size))
-        assert ok.item()
-        np.testing.assert_allclose(g.make_pose(R[0].numpy(), t[0].numpy()), pose, atol=1e-9)
+        sol = align(_synthetic_output(K_in, pose, reloc.input_size))
+        assert sol.ok.item()
+        np.testing.assert_allclose(g.make_pose(sol.R[0].numpy(), sol.t[0].numpy()), pose,
+                                   atol=1e-9)
     # And the real predict runs at both sizes and reports the grid's K for each.
     for image, K in ((native, K_NATIVE), (half, K_half)):
         pred = reloc.predict(image, K)

@@ -4,7 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.model.kabsch import (
+    GRADIENT_SOFTENING,
+    _ProcrustesRotation,
+    weighted_kabsch,
+)
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -95,20 +99,79 @@ def test_kabsch_handles_reflection_case_with_proper_rotation():
     np.testing.assert_allclose(R_np, _horn(a, b, np.ones(50))[0], atol=1e-8)
 
 
-def test_kabsch_passes_gradcheck_generic_and_near_degenerate():
-    torch.manual_seed(0)
-    R = torch.from_numpy(_random_rotation(np.random.default_rng(4)))
-    a = torch.randn(2, 12, 3, dtype=torch.double)
-    b = a @ R.T + 0.05 * torch.randn(2, 12, 3, dtype=torch.double)
-    w = torch.rand(2, 12, dtype=torch.double)
-    # Near (not at) degeneracy: almost collinear points, tiny spread off the line.
-    line = torch.linspace(-1, 1, 12, dtype=torch.double)[:, None] * torch.tensor([1.0, 2.0, 0.5])
-    a_line = (line + 1e-2 * torch.randn(12, 3, dtype=torch.double))[None]
-    b_line = a_line @ R.T + 1e-4 * torch.randn(1, 12, 3, dtype=torch.double)
-    for a_, b_, w_ in ((a, b, w), (a_line, b_line, torch.rand(1, 12, dtype=torch.double))):
-        inputs = tuple(x.clone().requires_grad_() for x in (a_, b_, w_))
-        assert weighted_kabsch(*inputs)[2].all()
-        assert torch.autograd.gradcheck(lambda *x: weighted_kabsch(*x)[:2], inputs, eps=1e-7)
+def _reflection_sign(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> float:
+    """det(V U^T) of the weighted cross-covariance: -1 where the reflection fix is active."""
+    mu_a = (w[..., None] * a).sum(1, keepdim=True) / w.sum()
+    mu_b = (w[..., None] * b).sum(1, keepdim=True) / w.sum()
+    H = (a - mu_a).transpose(1, 2) @ (w[..., None] * (b - mu_b))
+    U, _, Vh = torch.linalg.svd(H)
+    return float(torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2))))
+
+
+def _correspondences(seed: int, reflection: bool
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """12 noisy correspondences; with ``reflection`` the best fit is a mirror image."""
+    gen = torch.Generator().manual_seed(seed)
+    R = torch.from_numpy(_random_rotation(np.random.default_rng(seed)))
+    a = torch.randn(1, 12, 3, dtype=torch.double, generator=gen)
+    a[..., 2] *= 0.2   # a wall- or desk-like, nearly planar view
+    b = a @ R.T + 0.05 * torch.randn(1, 12, 3, dtype=torch.double, generator=gen)
+    if reflection:
+        b = b * torch.tensor([1.0, 1.0, -1.0], dtype=torch.double)
+    w = torch.rand(1, 12, dtype=torch.double, generator=gen) * 0.9 + 0.1
+    return a, b, w
+
+
+@pytest.mark.parametrize("reflection", [False, True], ids=["plain", "reflection"])
+@pytest.mark.parametrize("seed", range(6))
+def test_kabsch_gradients_match_finite_differences(seed, reflection):
+    a, b, w = _correspondences(seed, reflection)
+    assert _reflection_sign(a, b, w) == (-1.0 if reflection else 1.0)
+    inputs = tuple(x.clone().requires_grad_() for x in (a, b, w))
+    assert weighted_kabsch(*inputs)[2].all()
+    # R and t against camera points, scene points and weights.
+    assert torch.autograd.gradcheck(lambda *x: weighted_kabsch(*x)[:2], inputs, eps=1e-7,
+                                    atol=1e-6)
+
+
+def _rotation_layer_input(sigma: tuple[float, float, float], seed: int) -> torch.Tensor:
+    """H = U diag(|sigma|) V^T whose rotation has the signed singular values ``sigma``."""
+    rng = np.random.default_rng(seed)
+    U, V = _random_rotation(rng), _random_rotation(rng)
+    s = np.abs(np.asarray(sigma))
+    D = np.diag([1.0, 1.0, np.sign(sigma[2]) or 1.0])
+    # det(V D' U^T) must equal sign(sigma_3): flip V's last column if needed.
+    V = V @ D
+    return torch.from_numpy(U @ np.diag(s) @ V.T)[None]
+
+
+@pytest.mark.parametrize("sigma", [(1.0, 0.3, -0.25), (1.0, 0.05, -0.03), (1.0, 1e-3, 5e-4),
+                                   (1.0, 0.02, 0.0)],
+                         ids=["reflection", "near-degenerate-reflection", "near-collinear",
+                              "planar"])
+def test_rotation_layer_gradient_exact_where_well_conditioned(sigma):
+    H = _rotation_layer_input(sigma, 7).requires_grad_()
+    den = [abs(sigma[i] + sigma[j]) for i in range(3) for j in range(3) if i != j]
+    eps = GRADIENT_SOFTENING * sigma[0]
+    if min(den) >= 1.01 * eps:
+        assert torch.autograd.gradcheck(_ProcrustesRotation.apply, (H,), eps=1e-9, atol=1e-5)
+    G = torch.randn(1, 3, 3, dtype=torch.double, generator=torch.Generator().manual_seed(1))
+    (grad,) = torch.autograd.grad(_ProcrustesRotation.apply(H), H, G)
+    assert torch.isfinite(grad).all()
+    assert grad.norm() <= 2 * G.norm() / eps * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("sigma", [(1.0, 1e-3, -1e-3), (1.0, 0.004, -0.0035), (1.0, 0.0, 0.0)],
+                         ids=["reflection-s2-equals-s3", "softened", "rank-1"])
+def test_rotation_layer_gradient_bounded_at_degeneracy(sigma):
+    H = _rotation_layer_input(sigma, 8).requires_grad_()
+    eps = GRADIENT_SOFTENING * sigma[0]
+    for seed in range(5):
+        G = torch.randn(1, 3, 3, dtype=torch.double,
+                        generator=torch.Generator().manual_seed(seed))
+        (grad,) = torch.autograd.grad(_ProcrustesRotation.apply(H), H, G)
+        assert torch.isfinite(grad).all()
+        assert grad.norm() <= 2 * G.norm() / eps * (1 + 1e-9)
 
 
 def test_kabsch_gradient_finite_for_repeated_singular_values():

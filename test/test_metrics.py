@@ -92,3 +92,27 @@ def test_percentile_matches_numpy_and_keeps_infinite_errors():
     assert mt.percentile(x, 90) == pytest.approx(np.percentile(x, 90))
     assert mt.percentile([0.1, 0.2, math.inf], 90) == math.inf
     assert mt.percentile([0.1, 0.2, math.inf], 50) == pytest.approx(0.2)
+
+
+def test_refusal_reports_the_oracle_that_refuses_the_largest_true_errors():
+    from structpose_ros.evaluation.metrics import failure_awareness
+
+    pos = np.arange(1.0, 11.0)             # 1 .. 10 m
+    fa = failure_awareness(-pos, pos, pos)  # a perfect quality figure
+    oracle = fa["oracle_p90_position_m"]["0.2"]
+    kept = next(r for r in fa["refusal"] if abs(r["refused"] - 0.2) < 1e-9)
+    assert oracle == pytest.approx(kept["p90_position_m"])
+    assert oracle == pytest.approx(np.percentile(np.arange(1.0, 9.0), 90))
+
+
+def test_border_rings_count_cells_from_the_edge():
+    from structpose_ros.evaluation.metrics import border_ring, ring_summary
+
+    ring = border_ring((15, 20))
+    assert ring[0].tolist() == [0] * 20 and ring[7, 10] == 4 and ring[3, 3] == 3
+    errors = [ring.astype(float)]
+    rows = ring_summary(errors, [np.ones((15, 20))])
+    assert [r["ring"] for r in rows] == ["0", "1", "2", "3", "4+"]
+    assert [r["gt_endpoint_error_median_m"] for r in rows] == [0, 1, 2, 3, 4]
+    assert sum(r["cells"] for r in rows) == pytest.approx(1.0)
+    assert rows[0]["cells"] == pytest.approx((2 * 20 + 2 * 13) / 300)

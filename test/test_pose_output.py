@@ -197,7 +197,7 @@ def test_covariance_scale_comes_from_parameter_then_checkpoint_then_default():
     extra = {"covariance_scale": {"position": 7.0, "rotation": 9.0}}
     assert resolve_covariance_scale(3.0, 0.0, extra)[0] == CovarianceScale(3.0, 9.0)
     scale, source = resolve_covariance_scale(0.0, 0.0, extra)
-    assert scale == CovarianceScale(7.0, 9.0) and "position 7 (checkpoint)" in source
+    assert scale == CovarianceScale(7.0, 9.0) and "position 7 (checkpoint, kabsch)" in source
     bad = {"covariance_scale": {"position": float("nan"), "rotation": -1}}
     assert resolve_covariance_scale(0.0, 0.0, bad)[0] == DEFAULT_COVARIANCE_SCALE
     assert resolve_covariance_scale(0.0, 0.0, None)[1].endswith("(built-in default)")

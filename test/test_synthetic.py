@@ -164,3 +164,22 @@ def test_make_scene_command_writes_a_readable_scene(tmp_path: Path,
     assert len(SevenScenesScene(out, "all")) == 3
     with pytest.raises(SystemExit, match="not empty"):
         cli.main(args)
+
+
+def test_validation_sequence_is_displaced_like_the_test_sequence_but_not_it(tmp_path: Path
+                                                                            ) -> None:
+    cfg = SyntheticConfig(seed=0, train_frames=40, test_frames=20, train_sequences=2,
+                          validation_sequences=1)
+    plan = plan_scene(cfg)
+    assert (plan.train, plan.test, plan.validation) == (["seq-01", "seq-02"], ["seq-03"],
+                                                        ["seq-04"])
+    # Adding a validation sequence leaves the test sequence as it was.
+    without = plan_scene(SyntheticConfig(seed=0, train_frames=40, test_frames=20,
+                                         train_sequences=2))
+    np.testing.assert_array_equal(plan.poses["seq-03"], without.poses["seq-03"])
+    train = np.concatenate([plan.poses[s] for s in plan.train])
+    far = train_test_gap(train, plan.poses["seq-04"])
+    test = train_test_gap(train, plan.poses["seq-03"])
+    assert far[0] > 0.05 and far[1] > 3.0
+    assert 0.5 < far[0] / test[0] < 2.0
+    assert np.abs(plan.poses["seq-04"][:, :3, 3] - plan.poses["seq-03"][:, :3, 3]).max() > 0.3

@@ -18,7 +18,7 @@ from structpose_ros.training import config as tc
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate
 from structpose_ros.training.losses import geometry_loss, pose_loss
-from structpose_ros.training.sources import FrameSource, SourceConfig
+from structpose_ros.training.sources import FrameSource, SourceConfig, SourceError
 from structpose_ros.training.trainer import Trainer
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -288,3 +288,45 @@ def test_resume_continues_bit_identically(scene, tmp_path):
         assert torch.equal(a[name], b[name]), name
     with pytest.raises(Exception, match="different settings"):
         Trainer(cfg.replace(stage1_lr=1e-3), data, tmp_path / "cut", **quiet).run(resume=True)
+
+
+def test_resume_from_a_complete_geometry_stage_may_change_the_pose_stage(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=1, keep_checkpoints=0)
+    data = _data(scene, cfg)
+    quiet = {"progress": False, "log": lambda m: None}
+    Trainer(cfg, data, tmp_path / "first", **quiet).run()
+    (tmp_path / "second" / "checkpoints").mkdir(parents=True)
+    shutil.copy(tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt",
+                tmp_path / "second" / "checkpoints")
+    other = cfg.replace(stage2_lr_other=1e-4, solver="robust", stage2_through_solver=True)
+    result = Trainer(other, data, tmp_path / "second", **quiet).run(resume=True)
+    ckpt = load_checkpoint(result.model_path)
+    assert ckpt.extra["solver"]["name"] == "robust"
+    rows = list(__import__("csv").DictReader(open(tmp_path / "second" / "epochs.csv")))
+    assert [r["stage"] for r in rows] == ["2"]   # only the pose stage ran again
+    # A stage-1 setting still may not change.
+    (tmp_path / "third" / "checkpoints").mkdir(parents=True)
+    shutil.copy(tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt",
+                tmp_path / "third" / "checkpoints")
+    with pytest.raises(Exception, match="stage1_lr"):
+        Trainer(other.replace(stage1_lr=1e-3), data, tmp_path / "third", **quiet).run(
+            resume=True)
+
+
+def test_validation_blocks_are_frames_10_and_11_of_every_twenty():
+    from structpose_ros.training.sources import in_validation_block
+
+    held = [i for i in range(60) if in_validation_block(i)]
+    assert held == [10, 11, 30, 31, 50, 51]
+
+
+def test_holdout_splits_a_sequence_into_training_and_near_path_validation(tmp_path):
+    root = write_tiny_scene(tmp_path / "room", train_frames=64, test_frames=2, size=(64, 48))
+    names = {h: [FrameSource(root, SourceConfig(holdout=h)).get(i).name
+                 for i in range(len(FrameSource(root, SourceConfig(holdout=h))))]
+             for h in ("keep", "exclude", "only")}
+    assert names["only"] == [f"seq-01/frame-{i:06d}" for i in (10, 11, 30, 31, 50, 51)]
+    assert sorted(names["exclude"] + names["only"]) == sorted(names["keep"])
+    assert len(names["keep"]) == 64
+    with pytest.raises(SourceError, match="holdout must be one of"):
+        SourceConfig(holdout="some")

@@ -1,24 +1,30 @@
 """``structpose bench accuracy``: structpose against its baselines and ablations, one table.
 
 1. Renders a synthetic scene with a fixed seed (:mod:`structpose_ros.datasets.synthetic`): four
-   training sequences and one test sequence, each its own hand-held path through the room,
-   and prints how far the test frames lie from the nearest training frame (median position
-   and rotation gap; the benchmark refuses to run below 5 cm / 3 deg).
-2. Trains structpose with the ``cpu`` profile and the PoseNet-style baseline on the same
-   prepared frames with the same wall-clock budget each (structpose: 3/4 geometry stage, 1/4
-   pose stage; the budget, not the profile's epoch counts, ends each stage).
-3. Evaluates on the test sequence: structpose, the uniform-weights ablation, the geometry
-   stage alone (no pose stage), PnP-RANSAC on structpose's scene coordinates and PoseNet,
-   plus structpose on every 8th training frame (how much it overfits), and prints one table
-   with the pass / fail of the claims: structpose's median position and rotation errors at
-   most half of PoseNet's, learned weights better than uniform on both medians, and the
-   calibrated covariance's 95% ellipsoid holding 80-99% of the test frames' position errors
-   (factors fitted on one half of the test frames and checked on the other, both ways; the
-   coverage with the built-in factors is printed beside it, :mod:`structpose_ros.
-   evaluation.evaluate`).
+   training sequences, one test sequence and one far validation sequence, each its own
+   hand-held path through the room (test and validation displaced from the training routes
+   alike), and prints how far each set lies from the nearest training frame (median position
+   and rotation gap; the benchmark refuses to run below 5 cm / 3 deg on the test frames).
+2. Holds out the near-path validation blocks of the training sequences (frames 10-11 of every
+   20, :data:`structpose_ros.training.sources.VALIDATION_BLOCK`) and trains structpose with the
+   ``cpu`` profile (``--train-config`` overrides any field) and the PoseNet-style baseline on
+   the remaining frames with the same wall-clock budget each (structpose: 3/4 geometry stage,
+   1/4 pose stage; the budget, not the profile's epoch counts, ends each stage).
+3. Evaluates on the test frames and on both validation sets (near-path, far): structpose with
+   its default solver and with each solver, uniform weights under the default solver, the
+   geometry stage alone, PnP-RANSAC on structpose's scene coordinates and PoseNet, plus
+   structpose on every 8th training frame (how much it overfits); sweeps the robust solver's
+   settings on the validation frames (the rule that chose the default); and prints the
+   claims on the test frames: structpose's medians at most half of PoseNet's, its 5 cm / 5
+   deg and 10 cm / 10 deg shares at least PnP-RANSAC's and 5 cm / 5 deg at least 10%, learned
+   weights better than uniform on both medians, refusing the worst 20% by quality cutting
+   the 90th-percentile position error by at least 70% of what refusing the 20% largest true
+   errors cuts, and the calibrated covariance's 95% ellipsoid holding 80-99% of the position
+   errors (factors fitted on one half of the test frames and checked on the other, both
+   ways; the coverage with the built-in factors is printed beside it).
 
-Full run: about 80 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
-scene and 45 s per method, a smoke run of the whole harness in under 5 minutes whose numbers
+Full run: about 85 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
+scene and 45 s per method, a smoke run of the whole harness in under 6 minutes whose numbers
 mean nothing.
 """
 
@@ -35,12 +41,15 @@ if TYPE_CHECKING:
     import numpy as np
 
     from structpose_ros.evaluation.estimators import Estimator
+    from structpose_ros.training.config import TrainConfig
     from structpose_ros.training.trainer import TrainResult
 
 FULL: dict[str, Any] = {"train_frames": 100, "train_sequences": 4, "test_frames": 100,
-                        "test_sequences": 1, "image_size": (640, 480), "budget_min": 36.0}
+                        "test_sequences": 1, "validation_sequences": 1,
+                        "image_size": (640, 480), "budget_min": 36.0}
 QUICK: dict[str, Any] = {"train_frames": 24, "train_sequences": 2, "test_frames": 12,
-                         "test_sequences": 1, "image_size": (320, 240), "budget_min": 0.75}
+                         "test_sequences": 1, "validation_sequences": 1,
+                         "image_size": (320, 240), "budget_min": 0.75}
 #: Smallest median train-test gap (metres, degrees) the benchmark accepts.
 MIN_GAP = (0.05, 3.0)
 #: Share of the structpose budget given to the geometry stage (the rest: pose stage).
@@ -60,6 +69,10 @@ class AccuracyOptions:
     device: str = "cpu"
     backbone_weights: str = ""
     progress: bool = True
+    #: YAML file of TrainConfig fields applied over the cpu profile (sweeps, ablations).
+    train_config: Path | None = None
+    #: Train and evaluate the PoseNet baseline (its claims are skipped without it).
+    posenet: bool = True
 
 
 @dataclass
@@ -72,8 +85,16 @@ class Row:
     epochs: str = ""
 
 
-def _scene(out: Path, seed: int, spec: dict[str, Any], progress: bool
-           ) -> tuple[Path, tuple[float, float], int, int]:
+@dataclass
+class SceneInfo:
+    """The rendered scene: where, frame counts per set and each set's gap to training."""
+
+    root: Path
+    frames: dict[str, int]
+    gaps: dict[str, tuple[float, float]]   # set -> (median metres, median degrees)
+
+
+def _scene(out: Path, seed: int, spec: dict[str, Any], progress: bool) -> SceneInfo:
     import numpy as np
 
     from structpose_ros.datasets.synthetic import (
@@ -82,18 +103,22 @@ def _scene(out: Path, seed: int, spec: dict[str, Any], progress: bool
         train_test_gap,
         write_scene,
     )
+    from structpose_ros.training.sources import in_validation_block
 
     w, h = spec["image_size"]
     f = 525.0 * w / 640.0
     cfg = SyntheticConfig(seed=seed, train_frames=spec["train_frames"],
                           test_frames=spec["test_frames"],
                           train_sequences=spec["train_sequences"],
-                          test_sequences=spec["test_sequences"], image_size=(w, h),
+                          test_sequences=spec["test_sequences"],
+                          validation_sequences=spec["validation_sequences"], image_size=(w, h),
                           color_K=(f, f, (w - 1) / 2.0, (h - 1) / 2.0))
     plan = plan_scene(cfg)
-    train = np.concatenate([plan.poses[s] for s in plan.train])
-    test = np.concatenate([plan.poses[s] for s in plan.test])
-    gap = train_test_gap(train, test)
+    held = np.array([in_validation_block(i) for i in range(cfg.train_frames)])
+    train = np.concatenate([plan.poses[s][~held] for s in plan.train])
+    sets = {"test": np.concatenate([plan.poses[s] for s in plan.test]),
+            "val-near": np.concatenate([plan.poses[s][held] for s in plan.train]),
+            "val-far": np.concatenate([plan.poses[s] for s in plan.validation])}
     marker = out / "scene" / "bench-config.json"
     wanted = json.dumps({"seed": seed, **{k: list(v) if isinstance(v, tuple) else v
                                           for k, v in spec.items() if k != "budget_min"}})
@@ -101,7 +126,8 @@ def _scene(out: Path, seed: int, spec: dict[str, Any], progress: bool
         shutil.rmtree(out / "scene", ignore_errors=True)
         write_scene(out / "scene", cfg, progress=progress)
         marker.write_text(wanted)
-    return out / "scene", gap, len(train), len(test)
+    return SceneInfo(out / "scene", {"train": len(train), **{k: len(v) for k, v in sets.items()}},
+                     {k: train_test_gap(train, v) for k, v in sets.items()})
 
 
 def _table(rows: list[Row]) -> str:
@@ -127,41 +153,56 @@ def _table(rows: list[Row]) -> str:
 
 @dataclass
 class _Trained:
-    """The two trained models and their training times (seconds)."""
+    """The trained models and their training times (seconds)."""
 
     result: TrainResult
-    posenet_path: Path
+    posenet_path: Path | None
+    config: TrainConfig
     seconds: dict[str, float] = field(default_factory=dict)
+
+
+#: The frames of each evaluation set (split, holdout).
+SETS = {"test": ("test", "keep"), "val-near": ("train", "only"), "val-far": ("validation", "keep")}
+
+
+def bench_config(args: AccuracyOptions, budget_s: float) -> TrainConfig:
+    """The cpu profile, ``--train-config``'s fields, then the budget rules."""
+    from structpose_ros.training.config import build_config
+
+    config = build_config("cpu", args.train_config)
+    # The budget, not the profile's epoch counts, ends each stage (and drives its cosine
+    # schedule), so structpose trains exactly as long as PoseNet does.
+    return config.replace(
+        seed=args.seed, backbone_weights=args.backbone_weights, save_geometry_model=True,
+        stage1_epochs=BUDGET_EPOCHS, stage2_epochs=BUDGET_EPOCHS,
+        stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
+        stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
 
 
 def _train(args: AccuracyOptions, scene: Path, budget_s: float, device: Any) -> _Trained:
     """Phase 2: structpose (both stages) and PoseNet on the same frames and wall clock."""
     from structpose_ros.baselines.posenet import train_posenet
-    from structpose_ros.training.config import profile
     from structpose_ros.training.dataset import TrainingData
     from structpose_ros.training.sources import FrameSource, SourceConfig
     from structpose_ros.training.trainer import Trainer
 
-    # The budget, not the profile's epoch counts, ends each stage (and drives its cosine
-    # schedule), so structpose trains exactly as long as PoseNet does.
-    config = profile("cpu").replace(
-        seed=args.seed, backbone_weights=args.backbone_weights, save_geometry_model=True,
-        stage1_epochs=BUDGET_EPOCHS, stage2_epochs=BUDGET_EPOCHS,
-        stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
-        stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
-    data = TrainingData(FrameSource(scene, SourceConfig(split="train")), config.input_size,
-                        progress=args.progress)
+    config = bench_config(args, budget_s)
+    data = TrainingData(FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
+                        config.input_size, progress=args.progress,
+                        keep_depth=config.needs_full_depth)
     run_dir = args.out / "structpose"
     shutil.rmtree(run_dir, ignore_errors=True)
     t0 = time.perf_counter()
     result = Trainer(config, data, run_dir, device, progress=args.progress,
                      provenance={"source": str(scene), "bench": "accuracy"}).run()
-    structpose_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    posenet_path = train_posenet(config, data, args.out / "posenet" / "posenet.pt", device,
-                                 time_budget_s=budget_s, progress=args.progress)
-    return _Trained(result, posenet_path, {"structpose": structpose_s,
-                                           "posenet": time.perf_counter() - t0})
+    seconds = {"structpose": time.perf_counter() - t0}
+    posenet_path = None
+    if args.posenet:
+        t0 = time.perf_counter()
+        posenet_path = train_posenet(config, data, args.out / "posenet" / "posenet.pt", device,
+                                     time_budget_s=budget_s, progress=args.progress)
+        seconds["posenet"] = time.perf_counter() - t0
+    return _Trained(result, posenet_path, config, seconds)
 
 
 def _path(path: Path | None) -> Path:
@@ -169,59 +210,96 @@ def _path(path: Path | None) -> Path:
     return path
 
 
-def _evaluate_all(args: AccuracyOptions, scene: Path, trained: _Trained, dev: str
-                  ) -> tuple[list[Row], dict[str, dict[str, Any]]]:
-    """Phase 3: every method on the test frames, structpose on training frames; the plot."""
+def _estimators(trained: _Trained, dev: str) -> list[tuple[str, Estimator, bool, str]]:
+    """(label, estimator, uniform weights, key) of every method in the table."""
     from structpose_ros.baselines.posenet import PoseNetEstimator
     from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
+    from structpose_ros.model.config import SOLVERS
+
+    model = trained.result.model_path
+    default = trained.config.solver
+    out: list[tuple[str, Estimator, bool, str]] = [
+        (f"structpose ({default}, default)", StructposeEstimator(model, dev), False,
+         "structpose")]
+    out += [(f"structpose, {name} solver", StructposeEstimator(model, dev, solver=name), False,
+             name) for name in SOLVERS if name != default]
+    out += [
+        ("structpose, uniform weights", StructposeEstimator(model, dev, True), True, "uniform"),
+        ("structpose, geometry stage only",
+         StructposeEstimator(_path(trained.result.geometry_path), dev, solver=default), False,
+         "geometry-only"),
+        ("PnP-RANSAC on structpose coords", PnPEstimator(model, dev), False, "pnp"),
+    ]
+    if trained.posenet_path is not None:
+        out.append(("PoseNet (Kendall)", PoseNetEstimator(trained.posenet_path, dev), False,
+                    "posenet"))
+    return out
+
+
+def _evaluate_all(args: AccuracyOptions, scene: Path, trained: _Trained, dev: str
+                  ) -> tuple[dict[str, list[Row]], dict[str, dict[str, dict[str, Any]]]]:
+    """Phase 3: every method on every set, structpose on training frames; the plot."""
+    from structpose_ros.evaluation.estimators import StructposeEstimator
     from structpose_ros.evaluation.evaluate import evaluate, write_outputs
     from structpose_ros.evaluation.plots import cumulative_error_plot
     from structpose_ros.training.sources import FrameSource, SourceConfig
 
-    model, result = trained.result.model_path, trained.result
-    estimators: list[tuple[str, Estimator, bool, str]] = [
-        ("structpose", StructposeEstimator(model, dev), False, "structpose"),
-        ("structpose, uniform weights", StructposeEstimator(model, dev, True), True, "uniform"),
-        ("structpose, geometry stage only", StructposeEstimator(_path(result.geometry_path), dev),
-         False, "geometry-only"),
-        ("PnP-RANSAC on structpose coords", PnPEstimator(model, dev), False, "pnp"),
-        ("PoseNet (Kendall)", PoseNetEstimator(trained.posenet_path, dev), False, "posenet"),
-    ]
-    rows: list[Row] = []
+    rows: dict[str, list[Row]] = {}
+    summaries: dict[str, dict[str, dict[str, Any]]] = {}
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    summaries: dict[str, dict[str, Any]] = {}
-    test = SourceConfig(split="test")
-    for label, est, uniform, key in estimators:
-        est.name = label
-        res = evaluate(est, FrameSource(scene, test), progress=args.progress,
-                       uniform_weights=uniform)
-        write_outputs(res, args.out / "eval" / key)
-        rows.append(Row(label, res.summary, trained.seconds.get(key)))
-        curves[label] = (res.position_errors, res.rotation_errors)
-        summaries[key] = res.summary
-    train_eval = evaluate(StructposeEstimator(model, dev, name="structpose on training "
-                                              "frames (1/8)"),
-                          FrameSource(scene, SourceConfig(split="train", frame_step=8)),
+    for set_name, (split, holdout) in SETS.items():
+        rows[set_name], summaries[set_name] = [], {}
+        for label, est, uniform, key in _estimators(trained, dev):
+            est.name = label
+            res = evaluate(est, FrameSource(scene, SourceConfig(split=split, holdout=holdout)),
+                           progress=args.progress, uniform_weights=uniform)
+            write_outputs(res, args.out / "eval" / set_name / key)
+            rows[set_name].append(Row(label, res.summary, trained.seconds.get(key)))
+            summaries[set_name][key] = res.summary
+            if set_name == "test":
+                curves[label] = (res.position_errors, res.rotation_errors)
+    train_eval = evaluate(StructposeEstimator(trained.result.model_path, dev,
+                                              name="structpose on training frames (1/8)"),
+                          FrameSource(scene, SourceConfig(split="train", holdout="exclude",
+                                                          frame_step=8)),
                           progress=args.progress)
-    rows.append(Row(train_eval.name, train_eval.summary))
-    summaries["structpose-train-frames"] = train_eval.summary
+    rows["test"].append(Row(train_eval.name, train_eval.summary))
+    summaries["test"]["structpose-train-frames"] = train_eval.summary
     cumulative_error_plot(curves, args.out / "cumulative_errors.png", title="bench accuracy")
     return rows, summaries
 
 
-def _claims(summaries: dict[str, dict[str, Any]]) -> dict[str, bool]:
-    """The benchmark's claims, PASS (True) or FAIL."""
-    sp, pn, un = summaries["structpose"], summaries["posenet"], summaries["uniform"]
-    checks = {
-        "structpose median position <= 1/2 PoseNet's":
-            sp["median_position_m"] <= 0.5 * pn["median_position_m"],
-        "structpose median rotation <= 1/2 PoseNet's":
-            sp["median_rotation_deg"] <= 0.5 * pn["median_rotation_deg"],
-        "learned weights beat uniform (median position)":
-            sp["median_position_m"] < un["median_position_m"],
-        "learned weights beat uniform (median rotation)":
-            sp["median_rotation_deg"] < un["median_rotation_deg"],
-    }
+def refusal_cut(summary: dict[str, Any], share: float = 0.2) -> tuple[float, float]:
+    """(quality's, oracle's) cut of the 90th-percentile position error refusing ``share``."""
+    fa = summary["failure_awareness"]
+    base = fa["refusal"][0]["p90_position_m"]
+    row = next(r for r in fa["refusal"] if abs(r["refused"] - share) < 1e-9)
+    return base - row["p90_position_m"], base - fa["oracle_p90_position_m"][str(share)]
+
+
+def _claims(test: dict[str, dict[str, Any]]) -> dict[str, bool]:
+    """The benchmark's claims on the test frames, PASS (True) or FAIL."""
+    sp, un, pnp = test["structpose"], test["uniform"], test["pnp"]
+    checks: dict[str, bool] = {}
+    pn = test.get("posenet")
+    if pn is not None:
+        checks["structpose median position <= 1/2 PoseNet's"] = (
+            sp["median_position_m"] <= 0.5 * pn["median_position_m"])
+        checks["structpose median rotation <= 1/2 PoseNet's"] = (
+            sp["median_rotation_deg"] <= 0.5 * pn["median_rotation_deg"])
+    checks["structpose within 5 cm / 5 deg >= PnP-RANSAC's"] = (
+        sp["within_5cm_5deg"] >= pnp["within_5cm_5deg"])
+    checks["structpose within 10 cm / 10 deg >= PnP-RANSAC's"] = (
+        sp["within_10cm_10deg"] >= pnp["within_10cm_10deg"])
+    checks["structpose within 5 cm / 5 deg >= 10%"] = sp["within_5cm_5deg"] >= 0.10
+    checks["learned weights beat uniform (median position)"] = (
+        sp["median_position_m"] < un["median_position_m"])
+    checks["learned weights beat uniform (median rotation)"] = (
+        sp["median_rotation_deg"] < un["median_rotation_deg"])
+    if "failure_awareness" in sp:
+        cut, oracle = refusal_cut(sp)
+        checks[f"refusing the worst 20% by quality cuts p90 by {cut:.3f} m >= 70% of the "
+               f"oracle's {oracle:.3f} m"] = oracle > 0 and cut >= 0.7 * oracle
     cov = sp.get("covariance")
     if cov and "position" in cov:
         # The calibrated covariance a deployment publishes after 'structpose calibrate' on
@@ -231,6 +309,19 @@ def _claims(summaries: dict[str, dict[str, Any]]) -> dict[str, bool]:
         checks["calibrated covariance: 80-99% of position errors inside its 95% ellipsoid"] = (
             0.80 <= share <= 0.99)
     return checks
+
+
+def _sweep_lines(args: AccuracyOptions, scene: Path, model: Path, dev: str) -> list[str]:
+    """The robust solver's settings swept on the validation frames (never the test ones)."""
+    from structpose_ros.evaluation.solver_sweep import choose, format_sweep, sweep
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    sources = {name: FrameSource(scene, SourceConfig(split=split, holdout=holdout))
+               for name, (split, holdout) in SETS.items() if name != "test"}
+    result = sweep(str(model), sources, device=dev, progress=args.progress)
+    return ["solver sweep on the validation frames (median errors; score: mean ratio to "
+            "Kabsch over both sets and both errors):", *format_sweep(result),
+            f"  chosen on validation: {choose(result).describe()}"]
 
 
 def run(args: AccuracyOptions) -> int:
@@ -253,22 +344,33 @@ def run(args: AccuracyOptions) -> int:
     print(f"structpose bench accuracy{' --quick' if args.quick else ''}: {out}, "
           f"{budget_s / 60:.1f} min training per method, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    scene, gap, n_train, n_test = _scene(out, args.seed, spec, args.progress)
-    print(f"scene {scene}: {n_train} training / {n_test} test frames; test frames lie a median "
-          f"{gap[0]:.3f} m / {gap[1]:.1f} deg from the nearest training frame")
+    info = _scene(out, args.seed, spec, args.progress)
+    gap_lines = [f"  {name:<9} {info.frames[name]:4d} frames, {g[0]:.3f} m / {g[1]:.1f} deg"
+                 for name, g in info.gaps.items()]
+    print(f"scene {info.root}: {info.frames['train']} training frames; median distance to the "
+          "nearest training frame:\n" + "\n".join(gap_lines))
+    gap = info.gaps["test"]
     if gap[0] < MIN_GAP[0] or gap[1] < MIN_GAP[1]:
-        print(f"benchmark invalid: the gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
+        print(f"benchmark invalid: the test gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
         return 1
-    trained = _train(args, scene, budget_s, device)
-    rows, summaries = _evaluate_all(args, scene, trained, str(device))
-    checks = _claims(summaries)
-    lines = [f"scene: seed {args.seed}, {n_train} train / {n_test} test frames, gap "
-             f"{gap[0]:.3f} m / {gap[1]:.1f} deg (median test-to-nearest-train)",
-             f"training: cpu profile, {budget_s / 60:.1f} min each; structpose "
-             f"{trained.result.epochs} epochs per stage, device {device}",
-             "", _table(rows), ""]
+    trained = _train(args, info.root, budget_s, device)
+    rows, summaries = _evaluate_all(args, info.root, trained, str(device))
+    sweep_lines = _sweep_lines(args, info.root, trained.result.model_path, str(device))
+    checks = _claims(summaries["test"])
+    changed = {k: v for k, v in trained.config.to_dict().items()
+               if k not in ("stage1_epochs", "stage2_epochs", "seed", "save_geometry_model",
+                            "stage1_time_budget_s", "stage2_time_budget_s")
+               and v != profile_value(k)}
+    lines = [f"scene: seed {args.seed}, {info.frames['train']} training frames; median gap to "
+             "the nearest training frame:", *gap_lines,
+             f"training: cpu profile{f' with {changed}' if changed else ''}, "
+             f"{budget_s / 60:.1f} min each; structpose {trained.result.epochs} epochs per "
+             f"stage, device {device}, solver {trained.config.solver_config().describe()}"]
+    for set_name, set_rows in rows.items():
+        lines += ["", f"{set_name} frames:", _table(set_rows)]
+    lines += ["", *sweep_lines, "", "claims (test frames):"]
     lines += [f"  [{'PASS' if ok else 'FAIL'}] {name}" for name, ok in checks.items()]
-    cov = summaries["structpose"].get("covariance")
+    cov = summaries["test"]["structpose"].get("covariance")
     if cov:
         lines += ["", "covariance calibration (structpose, test frames):"]
         lines += format_covariance(cov)
@@ -279,11 +381,18 @@ def run(args: AccuracyOptions) -> int:
     text = "\n".join(lines)
     (out / "table.txt").write_text(text + "\n")
     (out / "results.json").write_text(json.dumps(jsonable(
-        {"gap": {"position_m": gap[0], "rotation_deg": gap[1]}, "budget_s": budget_s,
-         "checks": checks, "summaries": summaries, "train_seconds": trained.seconds}),
+        {"gaps": info.gaps, "budget_s": budget_s, "checks": checks, "summaries": summaries,
+         "train_seconds": trained.seconds, "config": trained.config.to_dict()}),
         indent=2) + "\n")
     print()
-    print(format_summary(summaries["structpose"]))
+    print(format_summary(summaries["test"]["structpose"]))
     print()
     print(text)
     return 0
+
+
+def profile_value(name: str) -> Any:
+    """The cpu profile's value of a TrainConfig field."""
+    from structpose_ros.training.config import profile
+
+    return profile("cpu").to_dict()[name]

@@ -334,18 +334,37 @@ def _positive(value: object) -> bool:
         and math.isfinite(value) and value > 0
 
 
-def resolve_covariance_scale(position: float, rotation: float,
-                             checkpoint_extra: dict[str, Any] | None
-                             ) -> tuple[CovarianceScale, str]:
-    """Factors and where they came from: each parameter if > 0, else checkpoint, else default."""
+def stored_covariance_scale(checkpoint_extra: dict[str, Any] | None, solver: str
+                            ) -> dict[str, Any]:
+    """The factors a checkpoint stores for ``solver`` ({} when none).
+
+    ``extra["covariance_scale"]`` maps solver names to {position, rotation}; a flat
+    {position, rotation} (written before there were several solvers) is the ``kabsch`` one.
+    """
     stored = (checkpoint_extra or {}).get(CHECKPOINT_KEY)
-    stored = stored if isinstance(stored, dict) else {}
+    if not isinstance(stored, dict):
+        return {}
+    if "position" in stored or "rotation" in stored:
+        return stored if solver == "kabsch" else {}
+    own = stored.get(solver)
+    return own if isinstance(own, dict) else {}
+
+
+def resolve_covariance_scale(position: float, rotation: float,
+                             checkpoint_extra: dict[str, Any] | None, solver: str = "kabsch"
+                             ) -> tuple[CovarianceScale, str]:
+    """Factors and where they came from: parameter, checkpoint (for ``solver``) or default.
+
+    Each factor is the parameter if > 0, else the checkpoint's for ``solver``, else the
+    built-in default.
+    """
+    stored = stored_covariance_scale(checkpoint_extra, solver)
     out, sources = {}, []
     for name, param in (("position", position), ("rotation", rotation)):
         if param > 0:
             out[name], src = float(param), "parameter"
         elif _positive(stored.get(name)):
-            out[name], src = float(stored[name]), "checkpoint"
+            out[name], src = float(stored[name]), f"checkpoint, {solver}"
         else:
             out[name], src = getattr(DEFAULT_COVARIANCE_SCALE, name), "built-in default"
         sources.append(f"{name} {out[name]:.4g} ({src})")

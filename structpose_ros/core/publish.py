@@ -32,11 +32,15 @@ REFUSAL_REASONS: dict[str, str] = {
 
 
 class PredictionMaps(Protocol):
-    """The per-cell maps of a prediction on the output grid (h, w), metres."""
+    """The per-cell maps of a prediction on the output grid (h, w), metres.
+
+    ``weights``: those the pose solver aligned with; ``network_weights``: the weighting CNN's.
+    """
 
     depth_m: np.ndarray
     weights: np.ndarray
     endpoint_error_m: np.ndarray
+    network_weights: np.ndarray
 
 
 class PosePrediction(PredictionMaps, Protocol):

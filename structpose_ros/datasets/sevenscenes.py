@@ -30,7 +30,11 @@ from structpose_ros.datasets.registration import (
     register_depth,
 )
 
-SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+#: Split files of the 7-Scenes layout; ``ValidationSplit.txt`` (optional) lists sequences
+#: kept for choosing settings, never trained or tested on (the synthetic benchmark writes one).
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt",
+               "validation": "ValidationSplit.txt"}
+SPLITS = ("train", "test", "validation", "all")
 SCENE_YAML = "scene.yaml"
 INVALID_DEPTH_MM = (0, 65535)
 _FRAME_RE = re.compile(r"^frame-(\d+)\.color\.png$")
@@ -313,8 +317,9 @@ class SevenScenesScene:
 
     Args:
         root: scene folder.
-        split: ``train`` (TrainSplit.txt), ``test`` (TestSplit.txt) or ``all`` (both split
-            files when present, otherwise every ``seq-*`` folder).
+        split: ``train`` (TrainSplit.txt), ``test`` (TestSplit.txt), ``validation``
+            (ValidationSplit.txt) or ``all`` (train and test when their split files are
+            present, otherwise every ``seq-*`` folder).
         config: camera model and depth handling; default :func:`load_config` (root).
 
     Attributes:
@@ -328,8 +333,8 @@ class SevenScenesScene:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: scene folder does not exist")
-        if split not in ("train", "test", "all"):
-            raise DatasetError(f"split must be 'train', 'test' or 'all', got {split!r}")
+        if split not in SPLITS:
+            raise DatasetError(f"split must be one of {SPLITS}, got {split!r}")
         self.split = split
         self.config = config if config is not None else load_config(self.root)
         self.sequences = self._split_sequences(split)

@@ -55,6 +55,9 @@ class SyntheticConfig:
         test_frames: frames in each test sequence.
         train_sequences: number of training sequences (seq-01, seq-02, ...).
         test_sequences: number of test sequences, numbered after the training ones.
+        validation_sequences: number of far validation sequences (ValidationSplit.txt),
+            numbered after the test ones: displaced and turned like the test sequences, but
+            along other training routes and with their own wobble.
         image_size: (width, height) in pixels.
         color_K: (fx, fy, cx, cy) in pixels.
         texel_m: texture resolution in metres per texel.
@@ -69,6 +72,7 @@ class SyntheticConfig:
     test_frames: int = 100
     train_sequences: int = 2
     test_sequences: int = 1
+    validation_sequences: int = 0
     image_size: tuple[int, int] = (640, 480)
     color_K: tuple[float, float, float, float] = (525.0, 525.0, 320.0, 240.0)
     texel_m: float = 0.006
@@ -490,6 +494,7 @@ class ScenePlan:
     poses: dict[str, np.ndarray]   # "seq-01" -> (N, 4, 4) camera-to-world
     train: list[str]
     test: list[str]
+    validation: list[str] = field(default_factory=list)
 
 
 def plan_scene(config: SyntheticConfig) -> ScenePlan:
@@ -498,7 +503,9 @@ def plan_scene(config: SyntheticConfig) -> ScenePlan:
     Each training sequence follows its own random route; test sequence k follows training
     route k (cyclically) displaced by ``config.test_offset_m`` and turned by
     ``config.test_offset_deg``, with its own wobble, as 7-Scenes' test sequences revisit the
-    places of the training ones on other paths.
+    places of the training ones on other paths. Validation sequence k does the same along
+    training route k + 1 (cyclically) with wobble of its own seed, so it is neither a test
+    sequence nor a copy of one.
     """
     room = make_room(config.seed, config.texel_m)
     train = [f"seq-{i + 1:02d}" for i in range(config.train_sequences)]
@@ -512,7 +519,14 @@ def plan_scene(config: SyntheticConfig) -> ScenePlan:
         poses[name] = camera_path(room, np.random.default_rng([config.seed, 11, route]),
                                   config.test_frames, np.random.default_rng([config.seed, 13, k]),
                                   config.test_offset_m, config.test_offset_deg)
-    return ScenePlan(room=room, poses=poses, train=train, test=test)
+    first = 1 + config.train_sequences + config.test_sequences
+    validation = [f"seq-{first + i:02d}" for i in range(config.validation_sequences)]
+    for k, name in enumerate(validation):
+        route = (k + 1) % max(1, config.train_sequences)
+        poses[name] = camera_path(room, np.random.default_rng([config.seed, 11, route]),
+                                  config.test_frames, np.random.default_rng([config.seed, 17, k]),
+                                  config.test_offset_m, config.test_offset_deg)
+    return ScenePlan(room=room, poses=poses, train=train, test=test, validation=validation)
 
 
 def train_test_gap(train_poses: np.ndarray, test_poses: np.ndarray) -> tuple[float, float]:
@@ -559,7 +573,8 @@ def write_scene(out: str | Path, config: SyntheticConfig, progress: bool = True,
     """Render and write a scene in the 7-Scenes layout under ``out``.
 
     Writes ``seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt}`` (8-bit RGB, 16-bit mm
-    with 65535 invalid, 7-Scenes text pose), ``TrainSplit.txt``, ``TestSplit.txt`` and
+    with 65535 invalid, 7-Scenes text pose), ``TrainSplit.txt``, ``TestSplit.txt``
+    (``ValidationSplit.txt`` with validation sequences) and
     ``scene.yaml`` (colour intrinsics, ``depth_registered: true``). Pose files are written
     first and frames rendered at the poses read back from them, so files agree to the
     written precision. ``workers`` > 1 renders in that many processes; the files are the
@@ -568,7 +583,10 @@ def write_scene(out: str | Path, config: SyntheticConfig, progress: bool = True,
     out = Path(out)
     plan = plan_scene(config)
     out.mkdir(parents=True, exist_ok=True)
-    for names, split in ((plan.train, "train"), (plan.test, "test")):
+    splits = [(plan.train, "train"), (plan.test, "test")]
+    if plan.validation:
+        splits.append((plan.validation, "validation"))
+    for names, split in splits:
         (out / SPLIT_FILES[split]).write_text(
             "".join(f"sequence{int(n[4:])}\n" for n in names))
     save_config(out, SceneConfig(color_K=config.color_K, depth_K=config.color_K,

@@ -19,6 +19,7 @@ from structpose_ros.baselines.pnp import PnPConfig, pnp_ransac_pose
 from structpose_ros.core.covariance import CovarianceScale, resolve_covariance_scale
 from structpose_ros.core.publish import PosePrediction
 from structpose_ros.model.checkpoint import Checkpoint
+from structpose_ros.model.config import SolverConfig
 from structpose_ros.model.relocalizer import Relocalizer
 
 
@@ -27,7 +28,8 @@ class Estimate:
     """One method's answer for one frame.
 
     ``maps`` (1/8 grid, when available): ``depth_m`` (h, w), ``scene_coords`` (h, w, 3),
-    ``cam_coords`` (h, w, 3), ``weights`` (h, w), ``endpoint_error_m`` (h, w).
+    ``cam_coords`` (h, w, 3), ``weights`` (h, w) (those the solver aligned with),
+    ``endpoint_error_m`` (h, w), ``network_weights`` (h, w) (the weighting CNN's).
     ``prediction``: what the node would decide on (structpose with learned weights only).
     """
 
@@ -52,25 +54,29 @@ class Estimator(Protocol):
 def _maps(pred: PosePrediction) -> dict[str, np.ndarray]:
     return {"depth_m": pred.depth_m, "scene_coords": pred.scene_coords,
             "cam_coords": pred.cam_coords, "weights": pred.weights,
-            "endpoint_error_m": pred.endpoint_error_m}
+            "endpoint_error_m": pred.endpoint_error_m,
+            "network_weights": pred.network_weights}
 
 
 class StructposeEstimator:
     """The structpose model through :class:`Relocalizer` (the runtime path).
 
-    ``uniform_weights`` runs the no-weighting ablation (all weights 1).
+    ``uniform_weights`` runs the no-weighting ablation (all weights 1); ``solver`` as for
+    :class:`Relocalizer` (default: the checkpoint's).
     ``covariance_scale``: the factors the node would publish the covariance with (the
     checkpoint's, else the built-in default); None for the ablation, which has no covariance.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
-                 uniform_weights: bool = False, name: str | None = None) -> None:
-        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
+                 uniform_weights: bool = False, name: str | None = None,
+                 solver: SolverConfig | str | None = None) -> None:
+        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None, solver=solver)
         self.uniform_weights = uniform_weights
         self.name = name or ("structpose (uniform weights)" if uniform_weights else "structpose")
         self.input_size = self.reloc.input_size
         self.covariance_scale: CovarianceScale | None = None if uniform_weights else \
-            resolve_covariance_scale(0.0, 0.0, self.reloc.checkpoint.extra)[0]
+            resolve_covariance_scale(0.0, 0.0, self.reloc.checkpoint.extra,
+                                     self.reloc.solver.name)[0]
 
     def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
         """Predict one frame."""

@@ -11,6 +11,9 @@ grid (:mod:`structpose_ros.training.targets`), and per-stage diagnostics:
   the correspondence error Kabsch has to cope with (depth and scene head together);
 * ``gt_endpoint_error_weighted_m``: the same, weighted by the weights used (learned or
   uniform): below the median when the weights favour good correspondences;
+* ``border_rings`` (summary): per ring of the output grid (ring k: cells k from the image
+  edge, 4+: the rest) the share of cells, the median correspondence error under the true
+  pose and the mean learned weight, pooled over frames - how much the border carries;
 * ``oracle_depth_position_error_m`` / ``oracle_scene_position_error_m``: position error of
   the weighted Kabsch pose when the camera points come from the true depth (only the scene
   coordinates predicted), or the scene points are the true ones (only the depth predicted),
@@ -72,7 +75,7 @@ from structpose_ros.evaluation.plots import (
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import resize_rgb
-from structpose_ros.training.sources import FrameSource
+from structpose_ros.training.sources import FrameSource, SourceFrame
 
 FRAME_COLUMNS = ["frame", "stamp_ns", "ok", "position_error_m", "rotation_error_deg", "quality",
                  "time_s", "depth_mae_m", "depth_within_0.125m", "depth_within_0.25m",
@@ -129,6 +132,7 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
     scale = getattr(estimator, "covariance_scale", None)
     material: list[ExampleFrame] = []
     depth_acc = mt.DepthAccumulator()
+    rings: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
     size = (int(estimator.input_size[0]), int(estimator.input_size[1]))
     bar = tqdm(desc=f"evaluate {estimator.name}", unit="frame", disable=not progress,
                total=len(source) if source.random_access else None)
@@ -146,38 +150,10 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
         row: dict[str, Any] = {"frame": frame.name, "stamp_ns": frame.stamp_ns, "ok": est.ok,
                                "position_error_m": pos, "rotation_error_deg": rot,
                                "quality": est.quality, "time_s": dt}
-        maps = est.maps
-        if maps:
-            h0, w0 = frame.rgb.shape[:2]
-            K_in = est.K_input if est.K_input is not None else resize_intrinsics(
-                frame.K, (w0, h0), size)
-            cam, scene = maps["cam_coords"].astype(float), maps["scene_coords"].astype(float)
-            e_gt = np.linalg.norm(cam @ gt[:3, :3].T + gt[:3, 3] - scene, axis=-1)
-            w = np.ones_like(e_gt) if uniform_weights else maps["weights"].astype(float)
-            row["gt_endpoint_error_median_m"] = float(np.median(e_gt))
-            row["gt_endpoint_error_weighted_m"] = float((w * e_gt).sum() / max(w.sum(), 1e-12))
-            if frame.depth_m is not None:
-                d8 = tg.block_median_depth(frame.depth_m, size, tg.STRIDE)
-                row.update(depth_acc.add(maps["depth_m"], d8))
-                row.pop("depth_cells", None)
-                s_gt, valid = tg.scene_coordinate_targets(d8, gt, K_in)
-                if valid.any():
-                    row["scene_coord_error_median_m"] = float(np.median(
-                        np.linalg.norm(scene[valid] - s_gt[valid], axis=-1)))
-                    cam_gt = unproject(d8, output_intrinsics(K_in, tg.STRIDE))
-                    row["oracle_depth_position_error_m"] = _kabsch_position_error(
-                        cam_gt[valid], scene[valid], w[valid], gt)
-                    row["oracle_scene_position_error_m"] = _kabsch_position_error(
-                        cam[valid], s_gt[valid].astype(float), w[valid], gt)
-            small = resize_rgb(frame.rgb, size)
-            if small.shape[1] > EXAMPLE_WIDTH:
-                small = resize_rgb(small, (EXAMPLE_WIDTH, EXAMPLE_WIDTH * small.shape[0]
-                                           // small.shape[1]))
-            material.append(ExampleFrame(frame.name, small, maps["depth_m"],
-                                         maps["scene_coords"],
-                                         np.ones_like(maps["weights"]) if uniform_weights
-                                         else maps["weights"], maps["endpoint_error_m"], pos,
-                                         rot))
+        if est.maps:
+            row.update(_map_diagnostics(est, frame, size, uniform_weights, depth_acc,
+                                        rings))
+            material.append(_example(est, frame, size, uniform_weights, pos, rot))
         if scale is not None and est.prediction is not None:
             row.update(_published_covariance(est, gt, scale, min_quality, cov_frames))
         row.update(_pose_fields("est", est.pose_cam_to_world if est.ok else None))
@@ -192,9 +168,58 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
         k: (np.array(e).reshape(-1, 3), np.array(c).reshape(-1, 3, 3))
         for k, (e, c) in cov_frames.items()})
     result.summary = summarise(result, depth_acc, source.describe())
+    if rings[0]:
+        result.summary["border_rings"] = mt.ring_summary(*rings)
     if scale is not None:
         result.summary["covariance"] = covariance_summary(result.covariance, scale, min_quality)
     return result
+
+
+def _map_diagnostics(est: Estimate, frame: SourceFrame, size: tuple[int, int],
+                     uniform_weights: bool, depth_acc: mt.DepthAccumulator,
+                     rings: tuple[list[np.ndarray], list[np.ndarray]]) -> dict[str, Any]:
+    """The per-stage diagnostics of a frame's 1/8 maps (module docstring)."""
+    maps, gt = est.maps, frame.pose_cam_to_world
+    assert gt is not None
+    row: dict[str, Any] = {}
+    h0, w0 = frame.rgb.shape[:2]
+    K_in = est.K_input if est.K_input is not None else resize_intrinsics(
+        frame.K, (w0, h0), size)
+    cam, scene = maps["cam_coords"].astype(float), maps["scene_coords"].astype(float)
+    e_gt = np.linalg.norm(cam @ gt[:3, :3].T + gt[:3, 3] - scene, axis=-1)
+    w = np.ones_like(e_gt) if uniform_weights else maps["weights"].astype(float)
+    row["gt_endpoint_error_median_m"] = float(np.median(e_gt))
+    row["gt_endpoint_error_weighted_m"] = float((w * e_gt).sum() / max(w.sum(), 1e-12))
+    if "network_weights" in maps:
+        rings[0].append(e_gt)
+        rings[1].append(maps["network_weights"].astype(float))
+    if frame.depth_m is not None:
+        d8 = tg.block_median_depth(frame.depth_m, size, tg.STRIDE)
+        row.update(depth_acc.add(maps["depth_m"], d8))
+        row.pop("depth_cells", None)
+        s_gt, valid = tg.scene_coordinate_targets(d8, gt, K_in)
+        if valid.any():
+            row["scene_coord_error_median_m"] = float(np.median(
+                np.linalg.norm(scene[valid] - s_gt[valid], axis=-1)))
+            cam_gt = unproject(d8, output_intrinsics(K_in, tg.STRIDE))
+            row["oracle_depth_position_error_m"] = _kabsch_position_error(
+                cam_gt[valid], scene[valid], w[valid], gt)
+            row["oracle_scene_position_error_m"] = _kabsch_position_error(
+                cam[valid], s_gt[valid].astype(float), w[valid], gt)
+    return row
+
+
+def _example(est: Estimate, frame: SourceFrame, size: tuple[int, int], uniform_weights: bool,
+             pos: float, rot: float) -> ExampleFrame:
+    """The frame's material for the example figure."""
+    maps = est.maps
+    small = resize_rgb(frame.rgb, size)
+    if small.shape[1] > EXAMPLE_WIDTH:
+        small = resize_rgb(small, (EXAMPLE_WIDTH, EXAMPLE_WIDTH * small.shape[0]
+                                   // small.shape[1]))
+    return ExampleFrame(frame.name, small, maps["depth_m"], maps["scene_coords"],
+                        np.ones_like(maps["weights"]) if uniform_weights else maps["weights"],
+                        maps["endpoint_error_m"], pos, rot)
 
 
 def _published_covariance(est: Estimate, gt: np.ndarray, scale: CovarianceScale,

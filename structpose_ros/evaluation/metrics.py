@@ -111,9 +111,48 @@ def failure_awareness(quality: np.ndarray, pos_err_m: np.ndarray, rot_err_deg: n
         rows.append(RefusalRow(s, int(kept.size), float(np.median(pos[kept])),
                                percentile(pos[kept], 90),
                                float(np.median(rot[kept]))))
+    worst_first = np.argsort(-np.where(np.isnan(pos), np.inf, pos), kind="mergesort")
+    oracle = {}
+    for s in shares:
+        kept = worst_first[int(np.ceil(s * n - 1e-9)):]
+        oracle[str(s)] = percentile(pos[kept], 90) if kept.size else float("nan")
     return {"refusal": [asdict(r) for r in rows],
+            "oracle_p90_position_m": oracle,
             "spearman_quality_position": spearman(q, pos),
             "spearman_quality_rotation": spearman(q, rot)}
+
+
+#: Border rings of the output grid reported separately (ring k: cells k from the edge);
+#: the rest are "inside".
+BORDER_RINGS = 4
+
+
+def border_ring(shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) int: each cell's distance from the grid's edge in cells, capped at BORDER_RINGS."""
+    h, w = shape
+    r = np.arange(h)[:, None]
+    c = np.arange(w)[None, :]
+    return np.minimum(np.minimum(r, h - 1 - r), np.minimum(c, w - 1 - c)).clip(max=BORDER_RINGS)
+
+
+def ring_summary(errors_m: list[np.ndarray], weights: list[np.ndarray]) -> list[dict[str, Any]]:
+    """Per border ring over all frames: share of cells, median error, mean weight.
+
+    ``errors_m`` and ``weights``: per frame (h, w) correspondence errors under the true pose
+    and the weighting CNN's weights.
+    """
+    if not errors_m:
+        return []
+    ring = border_ring(errors_m[0].shape)
+    e, w = np.stack(errors_m), np.stack(weights)
+    out = []
+    for k in range(BORDER_RINGS + 1):
+        m = np.broadcast_to(ring == k, e.shape)
+        out.append({"ring": str(k) if k < BORDER_RINGS else f"{k}+",
+                    "cells": float((ring == k).mean()),
+                    "gt_endpoint_error_median_m": float(np.median(e[m])),
+                    "weight_mean": float(w[m].mean())})
+    return out
 
 
 @dataclass

@@ -1,7 +1,8 @@
-"""Model configuration: every size of the network in one dataclass."""
+"""Model configuration: every size of the network, and the pose solver's settings."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -70,3 +71,64 @@ class ModelConfig:
         if "weight_channels" in d:
             d["weight_channels"] = tuple(int(c) for c in d["weight_channels"])
         return cls(**d)
+
+
+SOLVERS = ("kabsch", "robust")
+
+
+class SolverError(ValueError):
+    """Solver settings that cannot be used; the message names the field and value."""
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Which solver turns correspondences into a pose, and its settings."""
+
+    name: str = "kabsch"
+    #: Re-weighted Kabsch steps after the first alignment (``robust`` only).
+    iterations: int = 3
+    #: Cauchy kernel scale c in metres: an endpoint error of c halves a correspondence's weight.
+    scale_m: float = 0.05
+    #: Weight lambda of the network's depth in the per-ray depth step; inf: no depth step.
+    depth_prior: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.name not in SOLVERS:
+            raise SolverError(f"solver must be one of {SOLVERS}, got {self.name!r}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) \
+                or not 0 <= self.iterations <= 50:
+            raise SolverError(f"solver iterations must be an integer in [0, 50], got "
+                              f"{self.iterations!r}")
+        if not (math.isfinite(self.scale_m) and self.scale_m > 0):
+            raise SolverError(f"solver scale_m must be a positive number of metres, got "
+                              f"{self.scale_m!r}")
+        if not self.depth_prior > 0:
+            raise SolverError(f"solver depth_prior must be > 0 (inf: no depth step), got "
+                              f"{self.depth_prior!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict for checkpoints."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "solver") -> SolverConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise SolverError(f"{source}: unknown solver keys {unknown}; known: {sorted(known)}")
+        try:
+            return cls(**values)
+        except (SolverError, TypeError) as err:
+            raise SolverError(f"{source}: {err}") from None
+
+    def describe(self) -> str:
+        """One line for logs: the solver and the settings it uses."""
+        if self.name == "kabsch":
+            return "kabsch"
+        depth = "" if math.isinf(self.depth_prior) else f", depth prior {self.depth_prior:g}"
+        return f"robust ({self.iterations} Cauchy steps, scale {self.scale_m:g} m{depth})"
+
+
+#: The solver of checkpoints that store none (they were trained and checked with it).
+KABSCH = SolverConfig()

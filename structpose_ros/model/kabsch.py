@@ -12,13 +12,21 @@ pose, 7-Scenes' convention. Everything runs in float64.
 The backward pass of R = V D U^T is written out (``_ProcrustesRotation``) instead of going
 through ``torch.linalg.svd``'s, which divides by s_i^2 - s_j^2 and is infinite for repeated
 singular values. The rotation only depends on sums of *signed* singular values
-sigma = (s1, s2, d s3): with M = V^T G U for the incoming gradient G = dL/dR,
+sigma = S D = (s1, s2, d s3): with M = V^T G U for the incoming gradient G = dL/dR,
 
-    Y_ij = -(M_ij - M_ji) / (sigma_i + sigma_j)   (i != j),   dL/dH = U Y D V^T,
+    Y_ij = (M_ji - D_i D_j M_ij) / (sigma_i + sigma_j)   (i != j, Y_ii = 0),
+    dL/dH = U Y V^T,
 
-finite whenever sigma_i + sigma_j != 0, i.e. except for genuinely degenerate inputs
-(rank(H) < 2, or a reflection with s2 = s3), where the rotation itself is undefined; there the
-denominator is softened so the gradient stays finite, and ``ok`` is False.
+which reduces to the familiar (M_ji - M_ij) / (s_i + s_j) without a reflection (d = 1) and
+is exact (``torch.autograd.gradcheck``) with one. It is finite whenever sigma_i + sigma_j != 0,
+i.e. except for genuinely degenerate inputs (rank(H) < 2, or a reflection with s2 = s3), where
+the rotation itself is undefined. There 1 / (sigma_i + sigma_j) is replaced by
+x / eps^2 for |x| < eps = ``GRADIENT_SOFTENING`` * s1: exact wherever every |sigma_i + sigma_j|
+>= eps, continuous, and bounded, |dL/dH|_F <= 2 |G|_F / eps, so that one ill-conditioned frame
+moves Adam's moment estimates by at most 1 / ``GRADIENT_SOFTENING`` times what a
+well-conditioned frame of the same scale does. (This bound is the softening's job rather than
+gradient clipping's: clipping would rescale the whole batch by its worst frame, while the
+softening only touches the ill-conditioned frame, and is scale-free.)
 """
 
 from __future__ import annotations
@@ -31,6 +39,9 @@ import torch
 MIN_WEIGHT_SUM = 1e-6
 #: A batch element with s2 / s1 below this (points on a line or a single point) is degenerate.
 MIN_SINGULAR_RATIO = 1e-10
+#: Relative softening of the rotation's backward pass: 1 / (sigma_i + sigma_j) is exact where
+#: |sigma_i + sigma_j| >= GRADIENT_SOFTENING * s1 and bounded by 1 / (that) below it.
+GRADIENT_SOFTENING = 1e-2
 
 
 class _ProcrustesRotation(torch.autograd.Function):
@@ -53,14 +64,14 @@ class _ProcrustesRotation(torch.autograd.Function):
         U, S, V, D = ctx.saved_tensors
         sigma = S * D
         den = sigma.unsqueeze(-1) + sigma.unsqueeze(-2)
-        # Softened 1 / den: exact where |den| >> eps, bounded by 1 / (2 eps) at degeneracy.
-        eps = 1e-12 * S[..., :1].unsqueeze(-1).clamp_min(1e-30)
-        inv = den / (den * den + eps * eps)
+        eps = (GRADIENT_SOFTENING * S[..., :1]).unsqueeze(-1).clamp_min(1e-100)
+        inv = torch.where(den.abs() >= eps, 1.0 / torch.where(den == 0, eps, den),
+                          den / eps / eps)
         M = V.transpose(-1, -2) @ G @ U
-        Y = -(M - M.transpose(-1, -2)) * inv
+        DD = D.unsqueeze(-1) * D.unsqueeze(-2)
+        Y = (M.transpose(-1, -2) - DD * M) * inv
         Y = Y - torch.diag_embed(torch.diagonal(Y, dim1=-2, dim2=-1))
-        return U @ (Y * D.unsqueeze(-2)) @ V.transpose(-1, -2)
-
+        return U @ Y @ V.transpose(-1, -2)
 
 def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: torch.Tensor
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -16,7 +16,7 @@ from torch import nn
 from torchvision.models import resnet34
 
 from structpose_ros.model.config import ModelConfig
-from structpose_ros.model.kabsch import weighted_kabsch
+from structpose_ros.model.solver import KABSCH, Solution, SolverConfig, solve
 
 #: ImageNet normalisation that torchvision's ResNet expects (RGB, images in [0, 1]).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -201,29 +201,37 @@ class StructPoseNet(nn.Module):
         return NetworkOutput(scene, prox, prox_half, depth, cam, weights)
 
     def forward(self, image: torch.Tensor, K_input: torch.Tensor,
-                uniform_weights: bool = False) -> NetworkOutput:
-        """Network outputs plus the weighted-Kabsch pose.
+                uniform_weights: bool = False, solver: SolverConfig = KABSCH) -> NetworkOutput:
+        """Network outputs plus the camera-to-scene pose from ``solver``.
 
         Args:
             image: (B, 3, H, W) RGB in [0, 1], H and W the configured input size.
             K_input: (B, 3, 3) intrinsics of ``image`` in pixels.
             uniform_weights: align with w = 1 everywhere (the no-weighting ablation).
+            solver: the pose solver (:mod:`structpose_ros.model.solver`).
         """
         out = self.network(image, K_input)
-        out.R, out.t, out.ok = align(out, uniform_weights)
+        sol = align(out, uniform_weights, solver)
+        out.R, out.t, out.ok = sol.R, sol.t, sol.ok
         return out
 
 
-def align(out: NetworkOutput, uniform_weights: bool = False
-          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Weighted Kabsch on a network output: (R, t, ok), camera-to-scene."""
+def align(out: NetworkOutput, uniform_weights: bool = False, solver: SolverConfig = KABSCH,
+          inside: torch.Tensor | None = None) -> Solution:
+    """The pose of a network output from its correspondences (camera-to-scene).
+
+    ``inside`` (B, 1, h, w) bool, optional: cells to use (training masks cells shifted in from
+    outside the image); the others get weight 0.
+    """
     b = out.cam_coords.shape[0]
     cam = out.cam_coords.flatten(2).transpose(1, 2)
     scene = out.scene_coords.flatten(2).transpose(1, 2)
     w = out.weights.flatten(1)
     if uniform_weights:
         w = torch.ones_like(w)
-    return weighted_kabsch(cam.reshape(b, -1, 3), scene.reshape(b, -1, 3), w)
+    if inside is not None:
+        w = w * inside.flatten(1).to(w.dtype)
+    return solve(cam.reshape(b, -1, 3), scene.reshape(b, -1, 3), w, solver)
 
 
 def load_backbone_weights(net: StructPoseNet, path: str | Path) -> None:

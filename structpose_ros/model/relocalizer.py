@@ -18,6 +18,7 @@ import torch
 
 from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
 from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from structpose_ros.model.config import KABSCH, SOLVERS, SolverConfig, SolverError
 from structpose_ros.model.network import STRIDE, StructPoseNet, align
 
 _LOG = logging.getLogger("structpose_ros")
@@ -45,11 +46,12 @@ class Prediction:
     depth_m: np.ndarray        #: (h, w) float32 predicted depth, camera z, metres
     scene_coords: np.ndarray   #: (h, w, 3) float32 predicted world points, metres
     cam_coords: np.ndarray     #: (h, w, 3) float32 camera-frame points, metres
-    weights: np.ndarray        #: (h, w) float32 correspondence weights in [0, 1]
+    weights: np.ndarray        #: (h, w) float32 weights the solver aligned with, in [0, 1]
     endpoint_error_m: np.ndarray  #: (h, w) float32 |R p + t - s|, metres; NaN when not ok
     residual_rms_m: float      #: weighted RMS of the endpoint error, metres
     K_output: np.ndarray       #: (3, 3) intrinsics of the output grid
     K_input: np.ndarray        #: (3, 3) intrinsics of the resized network input
+    network_weights: np.ndarray  #: (h, w) float32 the weighting CNN's weights
 
 
 def select_device(device: str = "auto", log: Callable[[str], None] | None = None
@@ -103,12 +105,17 @@ class Relocalizer:
         channels_last: run the network in channels-last memory format (the faster CPU path
             measured by ``structpose bench latency``; results are deterministic either way).
         log: callable taking one message string (defaults to the ``structpose_ros`` logger).
+        solver: the pose solver, or its name (``kabsch``, ``robust``: with the checkpoint's
+            settings where it stores robust ones, else the defaults); None or "" = the
+            checkpoint's solver (``kabsch`` for checkpoints that store none).
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "auto",
-                 channels_last: bool = True, log: Callable[[str], None] | None = None) -> None:
+                 channels_last: bool = True, log: Callable[[str], None] | None = None,
+                 solver: SolverConfig | str | None = None) -> None:
         self.checkpoint = (checkpoint if isinstance(checkpoint, Checkpoint)
                            else load_checkpoint(checkpoint))
+        self.solver = resolve_solver(solver, self.checkpoint)
         self.device = select_device(device, log)
         self.channels_last = channels_last
         self.net: StructPoseNet = self.checkpoint.build_network().to(self.device)
@@ -153,7 +160,7 @@ class Relocalizer:
             uniform_weights: align with all weights 1 (the no-weighting ablation).
 
         The quality figure is ``q = mean(w) * exp(-r / 0.10 m)``, where ``mean(w)`` is the
-        mean correspondence weight over all output cells (the share of the image the
+        mean weight the solver aligned with over all output cells (the share of the image the
         weighting CNN trusts) and ``r = sqrt(sum w_i e_i^2 / sum w_i)`` is the weighted RMS
         of the post-alignment endpoint errors ``e_i = |R p_i + t - s_i|`` (how well the
         trusted points agree with the pose). Both factors lie in [0, 1], so q does; q is 0
@@ -168,18 +175,17 @@ class Relocalizer:
             image = image.contiguous(memory_format=torch.channels_last)
         K_t = torch.from_numpy(K_input).float()[None].to(self.device)
         out = self.net.network(image, K_t)
-        R, t, ok = align(out, uniform_weights)
-        ok_b = bool(ok[0])
+        sol = align(out, uniform_weights, self.solver)
+        ok_b = bool(sol.ok[0])
         pose = np.full((4, 4), np.nan)
         pose[3] = [0.0, 0.0, 0.0, 1.0]
         if ok_b:
-            pose[:3, :3] = R[0].cpu().numpy()
-            pose[:3, 3] = t[0].cpu().numpy()
-        cam = out.cam_coords[0].permute(1, 2, 0).double().cpu().numpy()
+            pose[:3, :3] = sol.R[0].cpu().numpy()
+            pose[:3, 3] = sol.t[0].cpu().numpy()
+        h, w = out.weights.shape[-2:]
+        cam = sol.cam_pts[0].reshape(h, w, 3).cpu().numpy()
         scene = out.scene_coords[0].permute(1, 2, 0).double().cpu().numpy()
-        weights = out.weights[0, 0].double().cpu().numpy()
-        if uniform_weights:
-            weights = np.ones_like(weights)
+        weights = sol.weights[0].reshape(h, w).cpu().numpy()
         err = np.linalg.norm(cam @ pose[:3, :3].T + pose[:3, 3] - scene, axis=-1)
         quality, rms = 0.0, float("nan")
         if ok_b and weights.sum() > 0:
@@ -191,7 +197,29 @@ class Relocalizer:
             depth_m=out.depth[0, 0].float().cpu().numpy(),
             scene_coords=scene.astype(np.float32), cam_coords=cam.astype(np.float32),
             weights=weights.astype(np.float32), endpoint_error_m=err.astype(np.float32),
-            residual_rms_m=rms, K_output=output_intrinsics(K_input, STRIDE), K_input=K_input)
+            residual_rms_m=rms, K_output=output_intrinsics(K_input, STRIDE), K_input=K_input,
+            network_weights=out.weights[0, 0].float().cpu().numpy())
 
 
-__all__ = ["CheckpointError", "InputError", "Prediction", "Relocalizer", "select_device"]
+def resolve_solver(solver: SolverConfig | str | None, checkpoint: Checkpoint) -> SolverConfig:
+    """The solver to run: ``solver`` itself, by name, or the checkpoint's (see Relocalizer)."""
+    if isinstance(solver, SolverConfig):
+        return solver
+    stored = checkpoint.extra.get("solver")
+    try:
+        own = (SolverConfig.from_dict(stored, f"{checkpoint.path}: extra.solver")
+               if isinstance(stored, dict) else KABSCH)
+    except SolverError as err:
+        raise CheckpointError(str(err)) from None
+    if not solver or solver == own.name:
+        return own
+    if solver == "kabsch":
+        return KABSCH
+    if solver == "robust":
+        return SolverConfig("robust")
+    raise SolverError(f"solver must be one of {SOLVERS} (or empty: the checkpoint's), got "
+                      f"{solver!r}")
+
+
+__all__ = ["CheckpointError", "InputError", "Prediction", "Relocalizer", "resolve_solver",
+           "select_device"]

@@ -15,6 +15,7 @@ import numpy as np
 
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
+from structpose_ros.model.config import SOLVERS
 
 #: QoS choices of the input subscriptions: name -> what it means.
 QOS_CHOICES = {
@@ -62,6 +63,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("image_transport", "raw", "How images arrive: "
               + "; ".join(f"{k} = {v}" for k, v in TRANSPORT_CHOICES.items()) + ".",
               read_only=True),
+    ParamSpec("solver", "", "Pose solver: '' = the checkpoint's (chosen on validation frames "
+              "when it was trained; kabsch for checkpoints that store none); kabsch = one "
+              "weighted Kabsch alignment (the paper); robust = Kabsch then Cauchy re-weighted "
+              "steps (structpose_ros.model.solver). The covariance factors are the checkpoint's "
+              "for that solver.", read_only=True),
     ParamSpec("min_quality", DEFAULT_MIN_QUALITY, "Frames whose quality (in [0, 1], "
               "mean weight x exp(-weighted RMS residual / 0.1 m)) lies below this publish no "
               "pose; they are counted as low_quality."),
@@ -103,6 +109,7 @@ class NodeConfig:
     camera_to_base: tuple[float, ...] = ()
     qos: str = "sensor_data"
     image_transport: str = "raw"
+    solver: str = ""
     min_quality: float = DEFAULT_MIN_QUALITY
     position_covariance_scale: float = 0.0
     rotation_covariance_scale: float = 0.0
@@ -208,6 +215,14 @@ def _qos(name: str, value: Any) -> str:
     return value
 
 
+def _solver(name: str, value: Any) -> str:
+    value = _string(name, value)
+    if value not in ("", *SOLVERS):
+        raise ConfigError(f"parameter {name} must be '' (the checkpoint's) or one of "
+                          f"{list(SOLVERS)}, got {value!r}")
+    return value
+
+
 def _transport(name: str, value: Any) -> str:
     value = _string(name, value)
     if value not in TRANSPORT_CHOICES:
@@ -238,6 +253,7 @@ _CHECKS = {
     "camera_to_base": lambda n, v: _transform(n, v, allow_empty=True),
     "qos": _qos,
     "image_transport": _transport,
+    "solver": _solver,
     "min_quality": _unit,
     "position_covariance_scale": _non_negative,
     "rotation_covariance_scale": _non_negative,

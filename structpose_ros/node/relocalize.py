@@ -127,11 +127,12 @@ class RelocalizeNode(Node):
         self.frames = self.config.frames()
         self.get_logger().info(f"config: {self.config}")
         self.relocalizer = Relocalizer(self.config.model_path, self.config.device,
-                                       log=self.get_logger().info)
+                                       log=self.get_logger().info, solver=self.config.solver)
+        self.get_logger().info(f"pose solver: {self.relocalizer.solver.describe()}")
         self.camera = self.relocalizer.camera
         self.cov_scale, self.cov_source = resolve_covariance_scale(
             self.config.position_covariance_scale, self.config.rotation_covariance_scale,
-            self.relocalizer.checkpoint.extra)
+            self.relocalizer.checkpoint.extra, self.relocalizer.solver.name)
         self.stats = NodeStats()
         self.throttle = ReasonThrottle(self.config.log_throttle)
         self._infos: dict[str, Any] = {}
@@ -186,7 +187,7 @@ class RelocalizeNode(Node):
         self.config, self.frames = config, frames
         self.cov_scale, self.cov_source = resolve_covariance_scale(
             config.position_covariance_scale, config.rotation_covariance_scale,
-            self.relocalizer.checkpoint.extra)
+            self.relocalizer.checkpoint.extra, self.relocalizer.solver.name)
         self.throttle.period = config.log_throttle
         return SetParametersResult(successful=True)
 

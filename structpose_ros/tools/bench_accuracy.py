@@ -14,7 +14,7 @@ from structpose_ros.bench.accuracy import AccuracyOptions
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``structpose bench accuracy``."""
     parser.add_argument("--quick", action="store_true",
-                        help="smoke run: tiny scene, 45 s per method (< 5 minutes)")
+                        help="smoke run: tiny scene, 45 s per method (< 6 minutes)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-accuracy"),
                         help="working folder (scene, runs, evaluations; default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="scene and training seed")
@@ -23,6 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     parser.add_argument("--backbone-weights", default="",
                         help="local torchvision ResNet-34 state dict for both methods' trunks")
+    parser.add_argument("--train-config", type=Path, default=None, metavar="YAML",
+                        help="TrainConfig fields applied over the cpu profile (ablations)")
+    parser.add_argument("--no-posenet", action="store_true",
+                        help="skip the PoseNet baseline (and its claims): sweeps, ablations")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -32,4 +36,5 @@ def run(args: argparse.Namespace) -> int:
 
     return accuracy.run(AccuracyOptions(args.quick, args.out, args.seed, args.budget_min,
                                         args.device, args.backbone_weights,
-                                        not args.no_progress))
+                                        not args.no_progress, args.train_config,
+                                        not args.no_posenet))

@@ -3,7 +3,8 @@
 The fit itself is :mod:`structpose_ros.evaluation.calibration`. ``--check BAG`` reports the
 coverage the factors give on other frames; without it the first half of the frames is fitted
 and the second half checked. ``--write`` stores the factors in the checkpoint's
-``extra["covariance_scale"]``, where the node and ``structpose replay`` pick them up.
+``extra["covariance_scale"]`` under the solver used (``--solver``, default the checkpoint's),
+where the node and ``structpose replay`` pick them up when they run that solver.
 """
 
 from __future__ import annotations
@@ -25,18 +26,29 @@ from structpose_ros.evaluation.calibration import (
     fit,
 )
 from structpose_ros.evaluation.replay import Predictor
+from structpose_ros.model.config import SOLVERS
 from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 
 
-def write_scale(checkpoint_path: Path, scale: CovarianceScale, provenance: dict[str, Any]) -> None:
-    """Store the factors in the checkpoint's extra (rewritten atomically)."""
+def write_scale(checkpoint_path: Path, scale: CovarianceScale, solver: str,
+                provenance: dict[str, Any]) -> None:
+    """Store the factors of ``solver`` in the checkpoint's extra (rewritten atomically)."""
     from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 
     ckpt = load_checkpoint(checkpoint_path)
     extra = dict(ckpt.extra)
-    extra[CHECKPOINT_KEY] = {"position": float(scale.position),
-                             "rotation": float(scale.rotation)}
-    extra["covariance_calibration"] = provenance
+    stored = extra.get(CHECKPOINT_KEY)
+    per_solver = dict(stored) if isinstance(stored, dict) else {}
+    if "position" in per_solver or "rotation" in per_solver:   # the flat, kabsch-only form
+        per_solver = {"kabsch": {k: per_solver[k] for k in ("position", "rotation")
+                                 if k in per_solver}}
+    per_solver[solver] = {"position": float(scale.position), "rotation": float(scale.rotation)}
+    extra[CHECKPOINT_KEY] = per_solver
+    calibrations = extra.get("covariance_calibration")
+    calibrations = dict(calibrations) if isinstance(calibrations, dict) and \
+        "fit_bags" not in calibrations else {}
+    calibrations[solver] = provenance
+    extra["covariance_calibration"] = calibrations
     save_checkpoint(checkpoint_path, ckpt.build_network(), ckpt.camera, extra, half=ckpt.half)
 
 
@@ -48,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bags to check the fitted factors on (default: second half)")
     parser.add_argument("--min-quality", type=float, default=DEFAULT_MIN_QUALITY)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--solver", choices=("", *SOLVERS), default="",
+                        help="pose solver to calibrate (default: the checkpoint's); the "
+                             "factors are stored for that solver")
     parser.add_argument("--write", action="store_true",
                         help="store the factors in the checkpoint's extra.covariance_scale "
                              f"(only when at least {MIN_CHECK_FRAMES} check frames hold "
@@ -78,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from structpose_ros.model.relocalizer import Relocalizer
 
     try:
-        relocalizer = Relocalizer(args.checkpoint, args.device)
+        relocalizer = Relocalizer(args.checkpoint, args.device, solver=args.solver)
         fit_data, check_data = _collect(args, relocalizer)
     except (BagError, CheckpointError, ValueError) as err:
         print(f"structpose calibrate: {err}", file=sys.stderr)
@@ -100,12 +115,12 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if args.write:
         scale = CovarianceScale(pos.scale, rot.scale)
-        write_scale(args.checkpoint, scale, {
+        write_scale(args.checkpoint, scale, relocalizer.solver.name, {
             "fit_bags": [str(b) for b in args.bags],
             "check_bags": [str(b) for b in args.check or []],
             "fit_frames": pos.fit_frames, "check_frames": pos.check_frames,
             "check_coverage_position": pos.check_coverage,
             "check_coverage_rotation": rot.check_coverage, "min_quality": args.min_quality})
-        print(f"wrote {CHECKPOINT_KEY} = {{position: {scale.position:.4g}, rotation: "
-              f"{scale.rotation:.4g}}} into {args.checkpoint}")
+        print(f"wrote {CHECKPOINT_KEY}.{relocalizer.solver.name} = {{position: "
+              f"{scale.position:.4g}, rotation: {scale.rotation:.4g}}} into {args.checkpoint}")
     return 0

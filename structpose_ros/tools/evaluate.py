@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from structpose_ros.model.config import SOLVERS
 from structpose_ros.tools.options import add_source_arguments, source_config_from_args
 
 if TYPE_CHECKING:
@@ -40,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pnp-threshold-px", type=float, default=0.0,
                         help="PnP inlier threshold in input pixels (default: 10 px at 640 wide, "
                              "scaled)")
+    parser.add_argument("--solver", choices=("", *SOLVERS), default="",
+                        help="structpose pose solver (default: the checkpoint's)")
     parser.add_argument("--out", type=Path, default=None, help="output folder")
     parser.add_argument("--examples", type=int, default=4, help="frames in examples.png")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
@@ -48,7 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weights: bool = False,
-                    device: str = "cpu", pnp_threshold_px: float = 0.0) -> Estimator:
+                    device: str = "cpu", pnp_threshold_px: float = 0.0, solver: str = ""
+                    ) -> Estimator:
     """The estimator a checkpoint and the flags describe."""
     from structpose_ros.baselines.pnp import PnPConfig
     from structpose_ros.baselines.posenet import PoseNetEstimator, is_posenet_checkpoint
@@ -63,7 +67,8 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
         if uniform_weights:
             raise ValueError("--uniform-weights does not apply to --method pnp")
         return PnPEstimator(checkpoint, device, PnPConfig(reprojection_error_px=pnp_threshold_px))
-    return StructposeEstimator(checkpoint, device, uniform_weights=uniform_weights)
+    return StructposeEstimator(checkpoint, device, uniform_weights=uniform_weights,
+                               solver=solver)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,13 +85,14 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         estimator = build_estimator(args.checkpoint, args.method, args.uniform_weights,
-                                    args.device, args.pnp_threshold_px)
+                                    args.device, args.pnp_threshold_px, args.solver)
         source = FrameSource(args.source, source_config_from_args(args, depth="expected"))
         print(f"structpose evaluate: {estimator.name} on {source.describe()}")
         result = evaluate(estimator, source, progress=not args.no_progress,
                           uniform_weights=args.uniform_weights)
         print("\n".join(source.report_lines()))
         variant = "-uniform" if args.uniform_weights else ("-pnp" if args.method == "pnp" else "")
+        variant += f"-{args.solver}" if args.solver and args.method != "pnp" else ""
         out = args.out or (args.checkpoint.resolve().parent
                            / f"eval-{args.source.resolve().stem}{variant}")
         paths = write_outputs(result, out, examples=args.examples)

@@ -12,6 +12,7 @@ from dataclasses import fields
 from typing import Any
 
 from structpose_ros.bag.config import BagSourceConfig
+from structpose_ros.datasets.sevenscenes import SPLITS
 from structpose_ros.training.config import (
     PROFILES,
     ConfigError,
@@ -19,7 +20,7 @@ from structpose_ros.training.config import (
     build_config,
     load_yaml,
 )
-from structpose_ros.training.sources import SourceConfig
+from structpose_ros.training.sources import HOLDOUTS, SourceConfig
 
 
 def add_bag_arguments(parser: argparse.ArgumentParser, poses: bool = True) -> None:
@@ -72,8 +73,12 @@ def add_source_arguments(parser: argparse.ArgumentParser, split_default: str = "
                          ) -> None:
     """Flags choosing frames of a scene folder or bag (shared by train and evaluate)."""
     group = parser.add_argument_group("frames (scene folder or bag)")
-    group.add_argument("--split", choices=("train", "test", "all"), default=split_default,
+    group.add_argument("--split", choices=SPLITS, default=split_default,
                        help=f"scene folders: which split's sequences (default {split_default})")
+    group.add_argument("--holdout", choices=HOLDOUTS, default="keep",
+                       help="the near-path validation blocks (frames 10-11 of every 20 of "
+                            "each sequence or bag): keep them (default), exclude them, or "
+                            "use only them")
     group.add_argument("--frame-step", type=int, default=1, help="use every n-th frame")
     group.add_argument("--max-frames", type=int, default=0, help="at most this many frames")
     add_bag_arguments(parser)
@@ -81,7 +86,7 @@ def add_source_arguments(parser: argparse.ArgumentParser, split_default: str = "
 
 def source_config_from_args(args: argparse.Namespace, depth: str = "required") -> SourceConfig:
     """The :class:`SourceConfig` of the flags of :func:`add_source_arguments`."""
-    return SourceConfig(split=args.split, frame_step=args.frame_step,
+    return SourceConfig(split=args.split, holdout=args.holdout, frame_step=args.frame_step,
                         max_frames=args.max_frames, bag=bag_config_from_args(args), depth=depth)
 
 

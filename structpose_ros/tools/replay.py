@@ -24,6 +24,7 @@ from structpose_ros.bag.writer import BagWriter
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation.replay import FrameResult, run_frames, summarise
+from structpose_ros.model.config import SOLVERS
 from structpose_ros.msgs import topics as tp
 from structpose_ros.msgs.builders import (
     image_message,
@@ -87,6 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-to-base", type=float, nargs=7, default=None,
                         metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
     parser.add_argument("--map-frame", default="map")
+    parser.add_argument("--solver", choices=("", *SOLVERS), default="",
+                        help="as the node's solver (default: the checkpoint's)")
     parser.add_argument("--rectify", action="store_true",
                         help="undistort frames with non-zero distortion (else skipped)")
     parser.add_argument("--no-debug", action="store_true", help="do not write debug images")
@@ -99,7 +102,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
                               "min_quality": args.min_quality, "map_frame": args.map_frame,
                               "position_covariance_scale": args.position_covariance_scale,
                               "rotation_covariance_scale": args.rotation_covariance_scale,
-                              "rectify": args.rectify}
+                              "rectify": args.rectify, "solver": args.solver}
     if args.scene_to_map:
         values["scene_to_map"] = args.scene_to_map
     if args.camera_to_base:
@@ -121,14 +124,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
         frames = config.frames()
-        relocalizer = Relocalizer(config.model_path, config.device)
+        relocalizer = Relocalizer(config.model_path, config.device, solver=config.solver)
     except (ConfigError, CheckpointError, ValueError) as err:
         print(f"structpose replay: {err}", file=sys.stderr)
         return 1
     scale, source = resolve_covariance_scale(config.position_covariance_scale,
                                              config.rotation_covariance_scale,
-                                             relocalizer.checkpoint.extra)
-    print(f"covariance scales: {source}", file=sys.stderr)
+                                             relocalizer.checkpoint.extra,
+                                             relocalizer.solver.name)
+    print(f"pose solver: {relocalizer.solver.describe()}; covariance scales: {source}",
+          file=sys.stderr)
     debug = not args.no_debug
     results = []
     report = FrameReport()

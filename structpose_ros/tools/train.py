@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"structpose train: {source.describe()}")
         print("configuration:\n" + config.describe())
         data = TrainingData(source, config.input_size, cache=config.cache_frames,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, keep_depth=config.needs_full_depth)
         print("\n".join(source.report_lines()))
         print(f"{len(data)} training frames; scene mean {list(data.stats.scene_mean)} m, "
               f"mean depth {data.stats.mean_depth:.3f} m; K at input size "

@@ -11,11 +11,14 @@ equal.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from structpose_ros.model.config import SolverConfig
 
 SCHEDULES = ("constant", "step", "cosine")
 STORAGES = ("float16", "float32")
@@ -66,6 +69,16 @@ class TrainConfig:
     stage2_lr_other: float = 1e-6
     stage2_schedule: str = "constant"
     stage2_time_budget_s: float = 0.0
+    # -- pose solver (stored in model.pt; structpose_ros/model/solver.py) ----------------
+    #: The run-time solver, ``kabsch`` or ``robust``, chosen on validation frames.
+    solver: str = "kabsch"
+    #: ``robust``: re-weighted Kabsch steps, Cauchy scale (metres), per-ray depth prior
+    #: weight (inf: no depth step).
+    solver_iterations: int = 3
+    solver_scale_m: float = 0.05
+    solver_depth_prior: float = math.inf
+    #: Stage 2 trains the weights through the run-time solver (else through plain Kabsch).
+    stage2_through_solver: bool = False
     # -- optimiser -------------------------------------------------------------------------
     weight_decay: float = 0.0
     #: Clip the gradient norm to this (0: no clipping).
@@ -82,6 +95,11 @@ class TrainConfig:
     shift_max_px: int = 0
     #: Apply the shift augmentation in stage 2 as well.
     shift_stage2: bool = True
+    #: Stage 1: the share of samples seen by the camera turned about its centre, and the
+    #: largest turn about each axis (pitch, yaw, roll) in degrees (0 disables; exact targets
+    #: from the full-resolution depth, training/augment.py).
+    rotate_probability: float = 0.5
+    rotate_max_deg: float = 0.0
     # -- bookkeeping --------------------------------------------------------------------------
     #: Epoch checkpoints (with optimiser state, for --resume) kept in OUT_DIR/checkpoints
     #: (0: all; each is about 3x model.pt).
@@ -104,6 +122,10 @@ class TrainConfig:
             if getattr(self, name) not in SCHEDULES:
                 raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
                                   f"got {getattr(self, name)!r}")
+        try:
+            self.solver_config()
+        except ValueError as err:
+            raise ConfigError(f"TrainConfig: {err}") from None
         if self.model_storage not in STORAGES:
             raise ConfigError(f"TrainConfig.model_storage must be one of {STORAGES}, got "
                               f"{self.model_storage!r}")
@@ -130,10 +152,14 @@ class TrainConfig:
                         "stage1_time_budget_s", "stage2_time_budget_s", "weight_decay",
                         "grad_clip_norm", "cosine_floor",
                         "jitter_brightness", "jitter_contrast", "jitter_saturation",
-                        "shift_max_px", "keep_checkpoints")
+                        "shift_max_px", "keep_checkpoints", "rotate_max_deg")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.rotate_probability <= 1 or self.rotate_max_deg > 45:
+            raise ConfigError(f"TrainConfig.rotate_probability must be in [0, 1] and "
+                              f"rotate_max_deg at most 45, got {self.rotate_probability} and "
+                              f"{self.rotate_max_deg}")
         for name in ("jitter_brightness", "jitter_contrast", "jitter_saturation"):
             if getattr(self, name) >= 1:
                 raise ConfigError(f"TrainConfig.{name} must be < 1, got {getattr(self, name)}")
@@ -142,6 +168,16 @@ class TrainConfig:
     def input_size(self) -> tuple[int, int]:
         """(width, height) of the network input in pixels."""
         return self.input_width, self.input_height
+
+    @property
+    def needs_full_depth(self) -> bool:
+        """Whether the training data must keep full-resolution depth (rotation augmentation)."""
+        return self.rotate_max_deg > 0
+
+    def solver_config(self) -> SolverConfig:
+        """The run-time pose solver these fields describe."""
+        return SolverConfig(self.solver, self.solver_iterations, self.solver_scale_m,
+                            self.solver_depth_prior)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of every field (for checkpoints, YAML and printing)."""

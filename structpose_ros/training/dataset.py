@@ -12,7 +12,10 @@ never interpolated across invalid pixels.
 (brightness, contrast, saturation) and a shift of the image by multiples of 8 px with the
 principal point moved by the same amount. Because the shift is a whole number of output
 cells, every target moves with the image and stays exact; cells shifted in from outside the
-image are marked ``inside = False`` and never trained on.
+image are marked ``inside = False`` and never trained on. With ``rotate_max_deg`` (stage 1),
+a share ``rotate_probability`` of the samples is instead the view of the camera turned about
+its centre (:mod:`structpose_ros.training.augment`), its targets recomputed from the
+full-resolution depth that :class:`TrainingData` then keeps (``keep_depth``).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import torch
 from tqdm import tqdm
 
 from structpose_ros.core.geometry import resize_intrinsics, scene_coordinates
+from structpose_ros.training import augment as aug
 from structpose_ros.training import targets as tg
 from structpose_ros.training.config import TrainConfig
 from structpose_ros.training.sources import FrameSource, SourceError, SourceFrame
@@ -61,9 +65,26 @@ class PreparedFrame:
     depth8: np.ndarray       # (h, w) float32
     scene8: np.ndarray       # (h, w, 3) float32
     half_phases: dict[tuple[int, int], np.ndarray]
+    #: Full-resolution depth in millimetres (0 = invalid) and its K, for the rotation
+    #: augmentation; None unless kept (2 bytes a pixel: 0.6 MB at 640x480).
+    depth_mm: np.ndarray | None = None
+    K_full: np.ndarray | None = None
+
+    def full_depth_m(self) -> np.ndarray:
+        """The kept full-resolution depth in metres, 0 = invalid."""
+        assert self.depth_mm is not None, "prepared without keep_depth"
+        return self.depth_mm.astype(np.float32) / np.float32(1000.0)
 
 
-def prepare_frame(frame: SourceFrame, input_size: tuple[int, int]) -> PreparedFrame:
+def depth_millimetres(depth_m: np.ndarray) -> np.ndarray:
+    """uint16 millimetres of a depth map in metres (NaN, <= 0 and > 65.534 m: 0)."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0) & (d < 65.5345)
+    return np.where(ok, np.rint(np.where(ok, d, 0.0) * 1000.0), 0).astype(np.uint16)
+
+
+def prepare_frame(frame: SourceFrame, input_size: tuple[int, int], keep_depth: bool = False
+                  ) -> PreparedFrame:
     """Resize and compute the targets of one frame (depth and pose required)."""
     if frame.depth_m is None:
         raise SourceError(f"{frame.name}: training needs depth registered to the colour image")
@@ -81,7 +102,9 @@ def prepare_frame(frame: SourceFrame, input_size: tuple[int, int]) -> PreparedFr
         name=frame.name, stamp_ns=frame.stamp_ns, rgb=resize_rgb(frame.rgb, input_size),
         K_input=K_input, pose=np.asarray(frame.pose_cam_to_world, dtype=np.float64),
         depth8=depth8, scene8=scene8,
-        half_phases=tg.half_resolution_phases(frame.depth_m, input_size))
+        half_phases=tg.half_resolution_phases(frame.depth_m, input_size),
+        depth_mm=depth_millimetres(frame.depth_m) if keep_depth else None,
+        K_full=np.asarray(frame.K, dtype=np.float64) if keep_depth else None)
 
 
 @dataclass(frozen=True)
@@ -124,13 +147,16 @@ class TrainingData:
     """The prepared training frames of a source, their statistics and camera.
 
     With ``cache`` (required for bags) every frame is prepared once and kept in memory
-    (~(W H 3 + 20 h w) bytes each: 60 kB at 160x120, 1 MB at 640x480); without, scene frames
-    are re-read and prepared on each access.
+    (~(W H 3 + 20 h w) bytes each: 60 kB at 160x120, 1 MB at 640x480, plus 2 bytes per
+    source pixel with ``keep_depth``); without, scene frames are re-read and prepared on each
+    access.
     """
 
     def __init__(self, source: FrameSource, input_size: tuple[int, int], cache: bool = True,
-                 progress: bool = True, log: Callable[[str], None] = print) -> None:
+                 progress: bool = True, log: Callable[[str], None] = print,
+                 keep_depth: bool = False) -> None:
         self.source = source
+        self.keep_depth = keep_depth
         self.input_size: tuple[int, int] = (int(input_size[0]), int(input_size[1]))
         self.cache = cache or not source.random_access
         acc = _StatisticsAccumulator()
@@ -142,7 +168,7 @@ class TrainingData:
         bar = tqdm(desc="preparing frames", unit="frame", disable=not progress,
                    total=len(source) if source.random_access else None)
         for frame in source:
-            prepared = prepare_frame(frame, self.input_size)
+            prepared = prepare_frame(frame, self.input_size, keep_depth)
             acc.add(frame)
             if self.K_input is None:
                 self.K_input = prepared.K_input
@@ -175,7 +201,7 @@ class TrainingData:
         """Prepared frame ``i`` (from memory, or read again)."""
         if self.cache:
             return self.frames[i]
-        return prepare_frame(self.source.get(i), self.input_size)
+        return prepare_frame(self.source.get(i), self.input_size, self.keep_depth)
 
 
 def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, brightness: float,
@@ -218,6 +244,9 @@ class GeometryDataset(torch.utils.data.Dataset):
         self.mean_depth = np.float32(data.stats.mean_depth)
         shift = config.shift_max_px if (stage == 1 or config.shift_stage2) else 0
         self.shifts = np.arange(-shift, shift + 1, 8)
+        self.rotate = augment and stage == 1 and config.rotate_max_deg > 0
+        if self.rotate and not data.keep_depth:
+            raise ValueError("rotate_max_deg needs the training data prepared with keep_depth")
         w, h = data.input_size
         self.shape8 = (h // 8, w // 8)
         self.shape16 = tg.grid_shape(data.input_size, tg.HALF_STRIDE)
@@ -254,6 +283,9 @@ class GeometryDataset(torch.utils.data.Dataset):
         else:
             img = frame.rgb.astype(np.float32) / 255.0
         K = frame.K_input.copy()
+        R_aug = self._draw_rotation(rng)
+        if R_aug is not None:
+            return self._turned(i, frame, img, R_aug)
         if dx or dy:
             img, _ = tg.shift_grid(img, dx, dy)
             K[0, 2] += dx
@@ -261,6 +293,38 @@ class GeometryDataset(torch.utils.data.Dataset):
         depth8, inside8 = tg.shift_grid(frame.depth8, dx // 8, dy // 8)
         scene8, _ = tg.shift_grid(frame.scene8, dx // 8, dy // 8)
         depth16, inside16 = tg.shift_half_grid(frame.half_phases, self.shape16, dx, dy)
+        return self._sample(i, img, K, frame.pose, depth8, scene8, inside8, depth16, inside16)
+
+    def _draw_rotation(self, rng: np.random.Generator) -> np.ndarray | None:
+        """The turn of this sample (drawn after the jitter), or None."""
+        if not self.rotate:
+            return None
+        cfg = self.config
+        turn = rng.random() < cfg.rotate_probability
+        angles = rng.uniform(-cfg.rotate_max_deg, cfg.rotate_max_deg, 3)
+        return aug.rotation_from_angles(*angles) if turn else None
+
+    def _turned(self, i: int, frame: PreparedFrame, img: np.ndarray, R_aug: np.ndarray
+                ) -> dict[str, Any]:
+        """Sample ``i`` seen by the camera turned by ``R_aug`` (no shift)."""
+        assert frame.K_full is not None
+        size = self.data.input_size
+        depth = aug.turn_depth(frame.full_depth_m(), frame.K_full, R_aug)
+        pose = aug.turned_pose(frame.pose, R_aug)
+        depth8 = tg.block_median_depth(depth, size, tg.STRIDE)
+        scene8, valid8 = tg.scene_coordinate_targets(depth8, pose, frame.K_input)
+        scene8[~valid8] = 0.0
+        depth16 = tg.block_median_depth(depth, size, tg.HALF_STRIDE)
+        return self._sample(i, aug.turn_colour(img, frame.K_input, R_aug), frame.K_input,
+                            pose, depth8, scene8, aug.inside_cells(frame.K_input, R_aug, size,
+                                                                   tg.STRIDE),
+                            depth16, aug.inside_cells(frame.K_input, R_aug, size,
+                                                      tg.HALF_STRIDE))
+
+    def _sample(self, i: int, img: np.ndarray, K: np.ndarray, pose: np.ndarray,
+                depth8: np.ndarray, scene8: np.ndarray, inside8: np.ndarray,
+                depth16: np.ndarray, inside16: np.ndarray) -> dict[str, Any]:
+        """The tensors of a sample from its image, K, pose and grids (0 depth = invalid)."""
         valid8, valid16 = depth8 > 0, depth16 > 0
         a = self.mean_depth
         prox8 = np.where(valid8, a / (depth8 + a), np.float32(1.0)).astype(np.float32)
@@ -270,7 +334,7 @@ class GeometryDataset(torch.utils.data.Dataset):
         return {
             "image": t(np.ascontiguousarray(img.transpose(2, 0, 1))),
             "K": t(K.astype(np.float32)),
-            "pose": t(frame.pose.copy()),
+            "pose": t(np.array(pose, dtype=np.float64)),
             "prox8": t(prox8[None]),
             "scene8": t(np.ascontiguousarray(centred.transpose(2, 0, 1).astype(np.float32))),
             "valid8": t(valid8[None]),

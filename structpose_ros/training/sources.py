@@ -26,7 +26,23 @@ from structpose_ros.bag.config import BagSourceConfig
 from structpose_ros.bag.frames import BagFrame, FrameReport, read_frames
 from structpose_ros.bag.reader import BagError, find_bags
 from structpose_ros.core.camera import CameraError, Rectifier, has_distortion
-from structpose_ros.datasets.sevenscenes import SPLIT_FILES, SevenScenesScene
+from structpose_ros.datasets.sevenscenes import SPLIT_FILES, SPLITS, SevenScenesScene
+
+#: Near-path validation frames: each training sequence (or bag) is cut into blocks of
+#: ``VALIDATION_BLOCK`` consecutive frames and block ``VALIDATION_OFFSET`` of every
+#: ``VALIDATION_PERIOD`` is held out (frames 10-11, 30-31, 50-51, ... of each sequence): 10%
+#: of the frames, each next to a training frame - on the benchmark a median 3.7 deg from the
+#: nearest one, as a robot near its mapped path sees (~4 deg on real data).
+VALIDATION_BLOCK = 2
+VALIDATION_PERIOD = 10
+VALIDATION_OFFSET = 5
+#: What ``SourceConfig.holdout`` does with those frames.
+HOLDOUTS = ("keep", "exclude", "only")
+
+
+def in_validation_block(index: int) -> bool:
+    """Whether frame ``index`` (0-based, within its sequence or bag) is a validation frame."""
+    return (index // VALIDATION_BLOCK) % VALIDATION_PERIOD == VALIDATION_OFFSET
 
 
 class SourceError(ValueError):
@@ -59,8 +75,10 @@ class SourceConfig:
     """Which frames to read and how.
 
     Attributes:
-        split: scene folders: ``train``, ``test`` or ``all``.
-        frame_step: keep every n-th frame (1 = all).
+        split: scene folders: ``train``, ``test``, ``validation`` or ``all``.
+        holdout: the near-path validation blocks (:func:`in_validation_block`): ``keep``
+            them, ``exclude`` them (training that is to be validated) or read ``only`` them.
+        frame_step: keep every n-th frame (1 = all), after ``holdout``.
         max_frames: stop after this many kept frames (0 = no limit).
         bag: topics and pose source of bags.
         depth: bags: how depth is used (:data:`structpose_ros.bag.frames.DEPTH_USES`):
@@ -69,6 +87,7 @@ class SourceConfig:
     """
 
     split: str = "train"
+    holdout: str = "keep"
     frame_step: int = 1
     max_frames: int = 0
     bag: BagSourceConfig = field(default_factory=BagSourceConfig)
@@ -76,8 +95,10 @@ class SourceConfig:
     keep_damaged: bool = True
 
     def __post_init__(self) -> None:
-        if self.split not in ("train", "test", "all"):
-            raise SourceError(f"split must be train, test or all, got {self.split!r}")
+        if self.split not in SPLITS:
+            raise SourceError(f"split must be one of {SPLITS}, got {self.split!r}")
+        if self.holdout not in HOLDOUTS:
+            raise SourceError(f"holdout must be one of {HOLDOUTS}, got {self.holdout!r}")
         if self.frame_step < 1 or self.max_frames < 0:
             raise SourceError(f"frame_step must be >= 1 and max_frames >= 0, got "
                               f"{self.frame_step} and {self.max_frames}")
@@ -106,7 +127,9 @@ class FrameSource:
         if is_scene_folder(self.path):
             self.kind = "scene"
             self.scene: SevenScenesScene | None = SevenScenesScene(self.path, self.config.split)
-            indices = list(range(0, len(self.scene), self.config.frame_step))
+            kept = [i for i, (_, index) in enumerate(self.scene.frames)
+                    if self._held(index)]
+            indices = kept[::self.config.frame_step]
             if self.config.max_frames:
                 indices = indices[:self.config.max_frames]
             self.indices = indices
@@ -123,6 +146,12 @@ class FrameSource:
                               "damage")
             self.indices = []
 
+    def _held(self, index: int) -> bool:
+        """Whether frame ``index`` of a sequence or bag passes ``holdout``."""
+        if self.config.holdout == "keep":
+            return True
+        return in_validation_block(index) == (self.config.holdout == "only")
+
     @property
     def random_access(self) -> bool:
         """True for scene folders (frames can be read by index)."""
@@ -136,8 +165,10 @@ class FrameSource:
     def describe(self) -> str:
         """What the source reads, in words."""
         if self.kind == "scene":
+            held = {"keep": "", "exclude": ", validation blocks excluded",
+                    "only": ", validation blocks only"}[self.config.holdout]
             return (f"scene {self.path} split {self.config.split}: {len(self.indices)} frames "
-                    f"(every {self.config.frame_step})")
+                    f"(every {self.config.frame_step}{held})")
         return (f"bag(s) {', '.join(str(b) for b in self.bags)}, poses from "
                 f"{self.config.bag.describe()}")
 
@@ -163,7 +194,8 @@ class FrameSource:
             try:
                 frames = read_frames(bag, self.config.bag, self.report, self.need_pose,
                                      self.config.depth, self.config.keep_damaged)
-                for n, frame in enumerate(frames):
+                held = (frame for n, frame in enumerate(frames) if self._held(n))
+                for n, frame in enumerate(held):
                     if n % self.config.frame_step:
                         continue
                     yield self._from_bag(bag, frame)

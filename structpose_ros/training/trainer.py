@@ -12,7 +12,8 @@ config; the newest ``keep_checkpoints`` are kept), ``geometry.pt`` (the network 
 1: the "without pose stage" ablation), ``model.pt`` (the final network), ``epochs.csv`` and
 ``steps.csv`` (losses, learning rates, times). ``--resume`` continues from the newest epoch
 checkpoint; without a time budget the result is bit-identical to an uninterrupted run on the
-same machine and device.
+same machine and device. Resuming from the checkpoint that completed stage 1 may change the
+pose stage's settings (:data:`STAGE2_FIELDS`): one geometry stage, several pose stages.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from structpose_ros.core.camera import CameraModel
 from structpose_ros.core.geometry import rotation_error_deg
 from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from structpose_ros.model.config import ModelConfig
-from structpose_ros.model.kabsch import weighted_kabsch
-from structpose_ros.model.network import StructPoseNet, load_backbone_weights
+from structpose_ros.model.network import StructPoseNet, align, load_backbone_weights
+from structpose_ros.model.solver import KABSCH
 from structpose_ros.training.config import TrainConfig, from_dict
 from structpose_ros.training.dataset import (
     GeometryDataset,
@@ -50,6 +51,11 @@ STATE_FORMAT = "structpose_ros.training_state"
 _CKPT_RE = re.compile(r"^stage([12])-epoch(\d{4})\.pt$")
 #: Settings that may differ between a run and its ``--resume`` (they do not change results).
 RESUMABLE_CHANGES = ("workers", "keep_checkpoints")
+#: Settings that only stage 2 reads: they may also differ when resuming from a complete
+#: stage 1 (trying pose-stage settings on one geometry stage).
+STAGE2_FIELDS = ("stage2_epochs", "stage2_lr_weights", "stage2_lr_other", "stage2_schedule",
+                 "stage2_time_budget_s", "stage2_through_solver", "shift_stage2", "solver",
+                 "solver_iterations", "solver_scale_m", "solver_depth_prior")
 
 
 class TrainingError(RuntimeError):
@@ -180,6 +186,8 @@ class Trainer:
             raise TrainingError(f"data prepared at {data.input_size}, config wants "
                                 f"{config.input_size}")
         self.ckpt_dir = self.out_dir / "checkpoints"
+        self.solver = config.solver_config()
+        self.stage2_solver = self.solver if config.stage2_through_solver else KABSCH
         assert data.K_input is not None
         self.camera = CameraModel(K=data.K_input, width=config.input_width,
                                   height=config.input_height)
@@ -247,10 +255,10 @@ class Trainer:
 
     def _save_model(self, net: StructPoseNet, path: Path, stage: int,
                     epochs: dict[int, int]) -> Path:
-        extra = {"training_summary": {"stage": stage, "epochs": {str(k): v for k, v in
-                                                                epochs.items()},
-                                      "config": self.config.to_dict(),
-                                      "data": self.data.fingerprint, **self._summary()}}
+        summary = {"stage": stage, "epochs": {str(k): v for k, v in epochs.items()},
+                   "config": self.config.to_dict(), "data": self.data.fingerprint,
+                   **self._summary()}
+        extra = {"solver": self.solver.to_dict(), "training_summary": summary}
         return save_checkpoint(path, net, self.camera, extra=extra,
                                half=self.config.model_storage == "float16")
 
@@ -264,8 +272,10 @@ class Trainer:
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise TrainingError(f"{path}: not a training checkpoint (no training state)")
         saved = from_dict(state["config"], str(path))
+        free = RESUMABLE_CHANGES + (STAGE2_FIELDS if state["stage"] == 1
+                                    and state["stage_complete"] else ())
         diff = [k for k, v in saved.to_dict().items()
-                if self.config.to_dict()[k] != v and k not in RESUMABLE_CHANGES]
+                if self.config.to_dict()[k] != v and k not in free]
         if diff:
             raise TrainingError(
                 f"{path}: was trained with different settings: "
@@ -428,11 +438,8 @@ class Trainer:
             return {"loss": float(loss.total.detach()), "scene_l1": float(loss.scene),
                     "depth_l1": float(loss.depth), "depth_half_l1": float(loss.depth_half)}
         out = net.network(batch["image"], batch["K"])
-        b = out.weights.shape[0]
-        weights = (out.weights * batch["inside8"].to(out.weights.dtype)).reshape(b, -1)
-        cam = out.cam_coords.flatten(2).transpose(1, 2)
-        scene = out.scene_coords.flatten(2).transpose(1, 2)
-        R, t, ok = weighted_kabsch(cam, scene, weights)
+        sol = align(out, solver=self.stage2_solver, inside=batch["inside8"])
+        R, t, ok = sol.R, sol.t, sol.ok
         ploss = pose_loss(R, t, ok, batch["pose"])
         row = {"loss": float(ploss.total.detach()), "rotation_l1": float(ploss.rotation),
                "translation_l1": float(ploss.translation), "failed": float((~ok).sum())}

@@ -1,0 +1,115 @@
+"""Choosing the pose solver's settings on validation frames.
+
+:func:`sweep` runs the network once per frame and every candidate solver on its output (the
+solvers differ only after the network), and :func:`choose` applies the rule that picked the
+default: the candidate with the lowest mean over the sets of its median position and
+rotation errors relative to plain Kabsch's, among those that lose no more than
+``MAX_NEAR_LOSS`` on any set's median position error (the near-path frames a robot on its
+mapped path sees must not pay for the far ones).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from structpose_ros.core.geometry import make_pose, pose_errors
+from structpose_ros.model.config import KABSCH, SolverConfig
+from structpose_ros.model.network import align
+from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.training.sources import FrameSource
+
+#: Largest loss of median position error against Kabsch a chosen solver may have on a set.
+MAX_NEAR_LOSS = 0.05
+
+
+def candidates() -> list[SolverConfig]:
+    """Kabsch and the robust solver over a grid of iterations, scales and depth priors."""
+    grid = itertools.product((1, 3, 5), (0.025, 0.05, 0.1, 0.2), (math.inf, 1.0))
+    return [KABSCH] + [SolverConfig("robust", n, c, lam) for n, c, lam in grid]
+
+
+@dataclass
+class SweepResult:
+    """Median errors per candidate (by :meth:`SolverConfig.describe`) and set."""
+
+    configs: list[SolverConfig]
+    median_position_m: dict[str, dict[str, float]]
+    median_rotation_deg: dict[str, dict[str, float]]
+
+
+@torch.inference_mode()
+def sweep(checkpoint: str, sources: dict[str, FrameSource],
+          configs: Iterable[SolverConfig] | None = None, device: str = "cpu",
+          progress: bool = True) -> SweepResult:
+    """Every candidate on every set's frames (poses required)."""
+    configs = list(configs or candidates())
+    reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
+    pos: dict[str, dict[str, list[float]]] = {c.describe(): {} for c in configs}
+    rot: dict[str, dict[str, list[float]]] = {c.describe(): {} for c in configs}
+    for set_name, source in sources.items():
+        for frame in tqdm(source, desc=f"solver sweep {set_name}", unit="frame",
+                          disable=not progress):
+            if frame.pose_cam_to_world is None:
+                continue
+            image, K_input = reloc.prepare(frame.rgb, frame.K)
+            out = reloc.net.network(image.to(reloc.device),
+                                    torch.from_numpy(K_input).float()[None].to(reloc.device))
+            for config in configs:
+                sol = align(out, solver=config)
+                p, r = math.inf, math.inf
+                if bool(sol.ok[0]):
+                    est = make_pose(sol.R[0].cpu().numpy(), sol.t[0].cpu().numpy())
+                    p, r = (float(v) for v in pose_errors(est, frame.pose_cam_to_world))
+                pos[config.describe()].setdefault(set_name, []).append(p)
+                rot[config.describe()].setdefault(set_name, []).append(r)
+    med = {k: {s: float(np.median(v)) for s, v in d.items()} for k, d in pos.items()}
+    med_rot = {k: {s: float(np.median(v)) for s, v in d.items()} for k, d in rot.items()}
+    return SweepResult(configs, med, med_rot)
+
+
+def score(result: SweepResult, config: SolverConfig) -> float:
+    """Mean over sets of the median position and rotation errors relative to Kabsch's."""
+    key, base = config.describe(), KABSCH.describe()
+    ratios = [result.median_position_m[key][s] / result.median_position_m[base][s]
+              for s in result.median_position_m[base]]
+    ratios += [result.median_rotation_deg[key][s] / result.median_rotation_deg[base][s]
+               for s in result.median_rotation_deg[base]]
+    return float(np.mean(ratios))
+
+
+def admissible(result: SweepResult, config: SolverConfig) -> bool:
+    """No set's median position error more than MAX_NEAR_LOSS above Kabsch's."""
+    key, base = config.describe(), KABSCH.describe()
+    return all(result.median_position_m[key][s] <= (1 + MAX_NEAR_LOSS) * v
+               for s, v in result.median_position_m[base].items())
+
+
+def choose(result: SweepResult) -> SolverConfig:
+    """The admissible candidate with the lowest :func:`score` (Kabsch if none beats it)."""
+    best = min((c for c in result.configs if admissible(result, c)),
+               key=lambda c: score(result, c), default=KABSCH)
+    return best if score(result, best) < 1.0 else KABSCH
+
+
+def format_sweep(result: SweepResult) -> list[str]:
+    """The sweep as printable lines, the chosen candidate marked."""
+    chosen = choose(result).describe()
+    sets = list(result.median_position_m[KABSCH.describe()])
+    head = f"  {'solver':<52}" + "".join(f"{s + ' m':>12}{s + ' deg':>13}" for s in sets) \
+        + f"{'score':>8}"
+    lines = [head]
+    for config in result.configs:
+        key = config.describe()
+        cells = "".join(f"{result.median_position_m[key][s]:>12.4f}"
+                        f"{result.median_rotation_deg[key][s]:>13.3f}" for s in sets)
+        mark = " <- chosen" if key == chosen else ("" if admissible(result, config)
+                                                   else " (loses > 5% on a set)")
+        lines.append(f"  {key:<52}{cells}{score(result, config):>8.3f}{mark}")
+    return lines
