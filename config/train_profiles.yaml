@@ -6,6 +6,7 @@
 paper:
   input_width: 640
   input_height: 480
+  padding_mode: zeros
   scene_kernel: 3
   seed: 0
   batch_size: 4
@@ -46,6 +47,7 @@ paper:
 cpu:
   input_width: 160
   input_height: 120
+  padding_mode: zeros
   scene_kernel: 3
   seed: 0
   batch_size: 8
@@ -60,7 +62,7 @@ cpu:
   stage1_time_budget_s: 0.0
   stage2_epochs: 10
   stage2_lr_weights: 0.001
-  stage2_lr_other: 1.0e-06
+  stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
   solver: kabsch
@@ -86,6 +88,7 @@ cpu:
 demo:
   input_width: 160
   input_height: 120
+  padding_mode: zeros
   scene_kernel: 3
   seed: 0
   batch_size: 8
@@ -100,7 +103,7 @@ demo:
   stage1_time_budget_s: 600.0
   stage2_epochs: 10
   stage2_lr_weights: 0.001
-  stage2_lr_other: 1.0e-06
+  stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 180.0
   solver: kabsch

@@ -147,7 +147,7 @@ def test_pnp_ransac_recovers_the_pose_from_exact_scene_coordinates_with_outliers
 
 
 def test_evaluate_command_runs_pnp_and_uniform_variants(scene, checkpoint, tmp_path):
-    for flags in (["--method", "pnp"], ["--uniform-weights"]):
+    for flags in (["--method", "pnp"], ["--uniform-weights"], ["--solver", "robust"]):
         out = tmp_path / flags[-1].strip("-")
         assert main(["evaluate", str(checkpoint), str(scene), "--out", str(out),
                      "--no-progress", *flags]) == 0

@@ -55,3 +55,25 @@ def test_camera_rays_use_cell_centres_and_principal_point():
     assert rays[0, 0, 0, 0] == 0.0
     assert rays[0, 1, 1, 0] == pytest.approx(0.0)  # row 1 centre v = 11.5 = cy
     assert rays[0, 0, 0, 1] == pytest.approx(8 / 100)
+
+
+def test_reflect_padding_changes_only_the_border_and_survives_a_checkpoint(tmp_path):
+    from structpose_ros.core.camera import CameraModel
+    from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    zeros = StructPoseNet(ModelConfig(160, 120)).eval()
+    reflect = StructPoseNet(ModelConfig(160, 120, padding_mode="reflect")).eval()
+    reflect.load_state_dict(zeros.state_dict())   # same weights: only the padding differs
+    image = torch.rand(1, 3, 120, 160)
+    K = torch.tensor([[[131.0, 0, 79.5], [0, 131.0, 59.5], [0, 0, 1]]])
+    with torch.no_grad():
+        a, b = zeros.network(image, K).scene_coords, reflect.network(image, K).scene_coords
+    assert a.shape == b.shape == (1, 3, 15, 20)
+    diff = (a - b).abs().amax(1)[0]
+    assert diff[0].min() > 0 and diff[:, 0].min() > 0   # every border cell moves
+    camera = CameraModel(K=K[0].double().numpy(), width=160, height=120)
+    path = save_checkpoint(tmp_path / "reflect.pt", reflect, camera)
+    assert load_checkpoint(path).build_network().config.padding_mode == "reflect"
+    with pytest.raises(ValueError, match="padding_mode"):
+        ModelConfig(padding_mode="circular")

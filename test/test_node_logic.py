@@ -63,6 +63,8 @@ def test_config_yaml_documents_every_parameter_with_its_default():
     ("camera_to_base", [0, 0, 0, 0, 0, 0, 5], "parameter camera_to_base quaternion"),
     ("debug_max_depth", 0.0, "parameter debug_max_depth must be > 0, got 0.0"),
     ("rectify", 1, "parameter rectify must be true or false, got 1"),
+    ("solver", "ransac", "parameter solver must be '' (the checkpoint's) or one of ['kabsch', "
+                         "'robust'], got 'ransac'"),
     ("position_covariance_scale", float("nan"),
      "parameter position_covariance_scale must be finite"),
 ])

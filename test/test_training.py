@@ -330,3 +330,21 @@ def test_holdout_splits_a_sequence_into_training_and_near_path_validation(tmp_pa
     assert len(names["keep"]) == 64
     with pytest.raises(SourceError, match="holdout must be one of"):
         SourceConfig(holdout="some")
+
+
+def test_train_with_holdout_chooses_the_solver_on_the_held_out_blocks(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    root = write_tiny_scene(tmp_path / "room", train_frames=14, test_frames=2, size=(64, 48))
+    out = tmp_path / "run"
+    assert main(["train", str(root), str(out), "--profile", "cpu", "--input-width", "64",
+                 "--input-height", "48", "--batch-size", "4", "--stage1-epochs", "1",
+                 "--stage2-epochs", "1", "--keep-checkpoints", "1", "--no-progress",
+                 "--holdout", "exclude", "--rotate-max-deg", "10"]) == 0
+    text = capsys.readouterr().out
+    assert "12 training frames" in text and "chosen on the held-out validation blocks" in text
+    extra = load_checkpoint(out / "model.pt").extra
+    selection = extra["solver_selection"]
+    assert "validation blocks only" in selection["sets"]["validation"]
+    assert extra["solver"]["name"] in ("kabsch", "robust")
+    assert any("<- chosen" in line for line in selection["table"])

@@ -10,12 +10,13 @@
    ``cpu`` profile (``--train-config`` overrides any field) and the PoseNet-style baseline on
    the remaining frames with the same wall-clock budget each (structpose: 3/4 geometry stage,
    1/4 pose stage; the budget, not the profile's epoch counts, ends each stage).
-3. Evaluates on the test frames and on both validation sets (near-path, far): structpose with
-   its default solver and with each solver, uniform weights under the default solver, the
-   geometry stage alone, PnP-RANSAC on structpose's scene coordinates and PoseNet, plus
-   structpose on every 8th training frame (how much it overfits); sweeps the robust solver's
-   settings on the validation frames (the rule that chose the default); and prints the
-   claims on the test frames: structpose's medians at most half of PoseNet's, its 5 cm / 5
+3. Chooses the solver and its settings on both validation sets (near-path, far;
+   :mod:`structpose_ros.evaluation.solver_sweep`) and stores the choice in model.pt.
+4. Evaluates on the test frames and on both validation sets: structpose with the chosen
+   solver and with the other one, uniform weights under the chosen solver, the geometry
+   stage alone, PnP-RANSAC on structpose's scene coordinates and PoseNet, plus structpose on
+   every 8th training frame (how much it overfits), and prints the claims on the test
+   frames: structpose's medians at most half of PoseNet's, its 5 cm / 5
    deg and 10 cm / 10 deg shares at least PnP-RANSAC's and 5 cm / 5 deg at least 10%, learned
    weights better than uniform on both medians, refusing the worst 20% by quality cutting
    the 90th-percentile position error by at least 70% of what refusing the 20% largest true
@@ -159,6 +160,7 @@ class _Trained:
     posenet_path: Path | None
     config: TrainConfig
     seconds: dict[str, float] = field(default_factory=dict)
+    solver: str = ""   # the name of the solver model.pt runs (after the selection)
 
 
 #: The frames of each evaluation set (split, holdout).
@@ -217,7 +219,7 @@ def _estimators(trained: _Trained, dev: str) -> list[tuple[str, Estimator, bool,
     from structpose_ros.model.config import SOLVERS
 
     model = trained.result.model_path
-    default = trained.config.solver
+    default = trained.solver or trained.config.solver
     out: list[tuple[str, Estimator, bool, str]] = [
         (f"structpose ({default}, default)", StructposeEstimator(model, dev), False,
          "structpose")]
@@ -226,8 +228,7 @@ def _estimators(trained: _Trained, dev: str) -> list[tuple[str, Estimator, bool,
     out += [
         ("structpose, uniform weights", StructposeEstimator(model, dev, True), True, "uniform"),
         ("structpose, geometry stage only",
-         StructposeEstimator(_path(trained.result.geometry_path), dev, solver=default), False,
-         "geometry-only"),
+         StructposeEstimator(_path(trained.result.geometry_path), dev), False, "geometry-only"),
         ("PnP-RANSAC on structpose coords", PnPEstimator(model, dev), False, "pnp"),
     ]
     if trained.posenet_path is not None:
@@ -311,17 +312,20 @@ def _claims(test: dict[str, dict[str, Any]]) -> dict[str, bool]:
     return checks
 
 
-def _sweep_lines(args: AccuracyOptions, scene: Path, model: Path, dev: str) -> list[str]:
-    """The robust solver's settings swept on the validation frames (never the test ones)."""
-    from structpose_ros.evaluation.solver_sweep import choose, format_sweep, sweep
+def _select_solver(args: AccuracyOptions, scene: Path, trained: _Trained, dev: str
+                   ) -> list[str]:
+    """Choose the solver on the validation frames (never the test ones) and store it."""
+    from structpose_ros.evaluation.solver_sweep import select_solver, store_solver
     from structpose_ros.training.sources import FrameSource, SourceConfig
 
     sources = {name: FrameSource(scene, SourceConfig(split=split, holdout=holdout))
                for name, (split, holdout) in SETS.items() if name != "test"}
-    result = sweep(str(model), sources, device=dev, progress=args.progress)
-    return ["solver sweep on the validation frames (median errors; score: mean ratio to "
-            "Kabsch over both sets and both errors):", *format_sweep(result),
-            f"  chosen on validation: {choose(result).describe()}"]
+    chosen, table = select_solver(trained.result.model_path, sources, dev, args.progress)
+    store_solver(_path(trained.result.geometry_path), chosen)   # the ablation runs it too
+    trained.solver = chosen.name
+    return ["solver chosen on the validation frames (median errors; score: mean ratio to "
+            "Kabsch over both sets and both errors):", *table,
+            f"  chosen and stored in model.pt: {chosen.describe()}"]
 
 
 def run(args: AccuracyOptions) -> int:
@@ -354,8 +358,8 @@ def run(args: AccuracyOptions) -> int:
         print(f"benchmark invalid: the test gap is below {MIN_GAP[0]} m / {MIN_GAP[1]} deg")
         return 1
     trained = _train(args, info.root, budget_s, device)
+    sweep_lines = _select_solver(args, info.root, trained, str(device))
     rows, summaries = _evaluate_all(args, info.root, trained, str(device))
-    sweep_lines = _sweep_lines(args, info.root, trained.result.model_path, str(device))
     checks = _claims(summaries["test"])
     changed = {k: v for k, v in trained.config.to_dict().items()
                if k not in ("stage1_epochs", "stage2_epochs", "seed", "save_geometry_model",
@@ -365,7 +369,7 @@ def run(args: AccuracyOptions) -> int:
              "the nearest training frame:", *gap_lines,
              f"training: cpu profile{f' with {changed}' if changed else ''}, "
              f"{budget_s / 60:.1f} min each; structpose {trained.result.epochs} epochs per "
-             f"stage, device {device}, solver {trained.config.solver_config().describe()}"]
+             f"stage, device {device}"]
     for set_name, set_rows in rows.items():
         lines += ["", f"{set_name} frames:", _table(set_rows)]
     lines += ["", *sweep_lines, "", "claims (test frames):"]

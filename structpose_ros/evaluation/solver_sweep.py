@@ -1,11 +1,13 @@
-"""Choosing the pose solver's settings on validation frames.
+"""Choosing the pose solver's settings on validation frames, and storing them in the model.
 
 :func:`sweep` runs the network once per frame and every candidate solver on its output (the
-solvers differ only after the network), and :func:`choose` applies the rule that picked the
-default: the candidate with the lowest mean over the sets of its median position and
-rotation errors relative to plain Kabsch's, among those that lose no more than
-``MAX_NEAR_LOSS`` on any set's median position error (the near-path frames a robot on its
-mapped path sees must not pay for the far ones).
+solvers differ only after the network), and :func:`choose` applies the rule: the candidate
+with the lowest mean over the sets of its median position and rotation errors relative to
+plain Kabsch's, among those that lose no more than ``MAX_NEAR_LOSS`` on any set's median
+position error (the near-path frames a robot on its mapped path sees must not pay for the
+far ones). :func:`select_solver` does both and writes the choice into the checkpoint
+(``extra["solver"]``, with the table in ``extra["solver_selection"]``), where the
+Relocalizer, the node, replay and evaluate take it from.
 """
 
 from __future__ import annotations
@@ -14,12 +16,15 @@ import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from structpose_ros.core.geometry import make_pose, pose_errors
+from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from structpose_ros.model.config import KABSCH, SolverConfig
 from structpose_ros.model.network import align
 from structpose_ros.model.relocalizer import Relocalizer
@@ -31,7 +36,7 @@ MAX_NEAR_LOSS = 0.05
 
 def candidates() -> list[SolverConfig]:
     """Kabsch and the robust solver over a grid of iterations, scales and depth priors."""
-    grid = itertools.product((1, 3, 5), (0.025, 0.05, 0.1, 0.2), (math.inf, 1.0))
+    grid = itertools.product((1, 3, 5), (0.05, 0.1, 0.2, 0.4), (math.inf, 1.0, 0.3))
     return [KABSCH] + [SolverConfig("robust", n, c, lam) for n, c, lam in grid]
 
 
@@ -113,3 +118,29 @@ def format_sweep(result: SweepResult) -> list[str]:
                                                    else " (loses > 5% on a set)")
         lines.append(f"  {key:<52}{cells}{score(result, config):>8.3f}{mark}")
     return lines
+
+
+def select_solver(checkpoint: Path, sources: dict[str, FrameSource], device: str = "cpu",
+                  progress: bool = True) -> tuple[SolverConfig, list[str]]:
+    """Sweep, choose, and store the choice in ``checkpoint`` (rewritten atomically).
+
+    Returns the chosen solver and the printable table.
+    """
+    result = sweep(str(checkpoint), sources, device=device, progress=progress)
+    chosen = choose(result)
+    lines = format_sweep(result)
+    store_solver(checkpoint, chosen, {
+        "sets": {name: src.describe() for name, src in sources.items()},
+        "rule": f"lowest mean error ratio to kabsch, losing at most {MAX_NEAR_LOSS:.0%} of "
+                "its median position error on any set", "table": lines})
+    return chosen, lines
+
+
+def store_solver(checkpoint: Path, solver: SolverConfig,
+                 selection: dict[str, Any] | None = None) -> None:
+    """Write ``solver`` (and how it was chosen) into the checkpoint's extra."""
+    ckpt = load_checkpoint(checkpoint)
+    extra = {**ckpt.extra, "solver": solver.to_dict()}
+    if selection is not None:
+        extra["solver_selection"] = selection
+    save_checkpoint(checkpoint, ckpt.build_network(), ckpt.camera, extra, half=ckpt.half)

@@ -6,6 +6,8 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+PADDING_MODES = ("zeros", "reflect")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -31,6 +33,9 @@ class ModelConfig:
     depth_head8_channels: int = 128
     #: Weighting CNN hidden channels (3x3, 3x3, 3x3 convolutions, then 1x1 to one weight).
     weight_channels: tuple[int, int, int] = (64, 128, 512)
+    #: How every padded convolution pads: ``zeros`` (torchvision's) or ``reflect`` (the
+    #: border cells see mirrored image content instead of a black frame).
+    padding_mode: str = "zeros"
 
     def __post_init__(self) -> None:
         for name in ("input_width", "input_height"):
@@ -40,6 +45,9 @@ class ModelConfig:
                                  f"got {value!r}")
         if self.scene_kernel % 2 != 1:
             raise ValueError(f"ModelConfig.scene_kernel must be odd, got {self.scene_kernel}")
+        if self.padding_mode not in PADDING_MODES:
+            raise ValueError(f"ModelConfig.padding_mode must be one of {PADDING_MODES}, got "
+                             f"{self.padding_mode!r}")
         if len(self.weight_channels) != 3:
             raise ValueError("ModelConfig.weight_channels needs 3 entries, "
                              f"got {self.weight_channels!r}")

@@ -73,6 +73,7 @@ class _ProcrustesRotation(torch.autograd.Function):
         Y = Y - torch.diag_embed(torch.diagonal(Y, dim1=-2, dim2=-1))
         return U @ Y @ V.transpose(-1, -2)
 
+
 def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: torch.Tensor
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Camera-to-scene rigid transform from weighted 3D-3D correspondences.

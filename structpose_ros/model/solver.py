@@ -26,6 +26,7 @@ from structpose_ros.model.kabsch import weighted_kabsch
 
 __all__ = ["KABSCH", "SOLVERS", "Solution", "SolverConfig", "SolverError", "solve"]
 
+
 @dataclass
 class Solution:
     """A solver's pose and what it aligned: R (B, 3, 3), t (B, 3) float64, ``ok`` (B,).

@@ -9,7 +9,10 @@ Examples::
     structpose train --write-profiles config/train_profiles.yaml
 
 ``SCENE_OR_BAG`` is a 7-Scenes-layout scene folder (``--split`` sequences, default train),
-an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources`).
+an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources`). With
+``--holdout exclude`` the near-path validation blocks (frames 10-11 of every 20) are left out
+of training, and afterwards the pose solver and its settings are chosen on them and stored
+in model.pt (:mod:`structpose_ros.evaluation.solver_sweep`).
 Configuration: ``--profile`` (paper, cpu, demo), then ``--config FILE.yaml``, then one flag
 per field (``structpose train --help`` lists them with their defaults).
 """
@@ -46,6 +49,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write every profile's values to YAML and exit")
     add_source_arguments(parser, "train")
     add_config_arguments(parser)
+
+
+def _select_solver(args: argparse.Namespace, model: Path, device: object) -> None:
+    """Choose the pose solver on the held-out validation blocks and store it in model.pt."""
+    from dataclasses import replace
+
+    from structpose_ros.evaluation.solver_sweep import select_solver
+    from structpose_ros.training.sources import FrameSource
+
+    held = FrameSource(args.source, replace(source_config_from_args(args), holdout="only"))
+    chosen, table = select_solver(model, {"validation": held}, str(device),
+                                  not args.no_progress)
+    print("pose solver chosen on the held-out validation blocks (median errors):")
+    print("\n".join(table))
+    print(f"stored in {model}: {chosen.describe()}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -88,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         trainer = Trainer(config, data, args.out_dir, device, progress=not args.no_progress,
                           provenance={"source": str(args.source), "frames": source.describe()})
         result = trainer.run(resume=args.resume)
+        if args.holdout == "exclude":
+            _select_solver(args, result.model_path, device)
     except (tc.ConfigError, SourceError, DatasetError, BagError, TrainingError,
             CheckpointError, ValueError) as err:
         print(f"structpose train: {err}", file=sys.stderr)

@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from structpose_ros.model.config import SolverConfig
+from structpose_ros.model.config import PADDING_MODES, SolverConfig
 
 SCHEDULES = ("constant", "step", "cosine")
 STORAGES = ("float16", "float32")
@@ -41,6 +41,8 @@ class TrainConfig:
     #: Network input size in pixels (multiples of 8); images and K are resized to it.
     input_width: int = 640
     input_height: int = 480
+    #: Padding of every padded convolution: ``zeros`` or ``reflect`` (ModelConfig).
+    padding_mode: str = "zeros"
     #: Kernel size of the scene-coordinate head's hidden convolutions (docs/method.md, step 3).
     scene_kernel: int = 3
     #: Seeds the initial weights, the frame order and the augmentation.
@@ -126,6 +128,9 @@ class TrainConfig:
             self.solver_config()
         except ValueError as err:
             raise ConfigError(f"TrainConfig: {err}") from None
+        if self.padding_mode not in PADDING_MODES:
+            raise ConfigError(f"TrainConfig.padding_mode must be one of {PADDING_MODES}, got "
+                              f"{self.padding_mode!r}")
         if self.model_storage not in STORAGES:
             raise ConfigError(f"TrainConfig.model_storage must be one of {STORAGES}, got "
                               f"{self.model_storage!r}")
@@ -196,8 +201,9 @@ class TrainConfig:
 #:
 #: ``paper``: the paper's schedule at 640x480 (50 + 10 epochs, step decay, no augmentation).
 #: ``cpu``: 160x120 (a 20x15 grid of 300 correspondences), batch 8, Adam 3e-4 with cosine
-#: decay, photometric jitter and shifts of up to 24 px; 30 + 10 epochs, about 60 s per epoch
-#: of 400 frames on 2 cores (~40 min for such a scene).
+#: decay, photometric jitter and shifts of up to 24 px; pose stage at 1e-5 outside the
+#: weighting CNN (chosen on validation frames against 1e-6 and 1e-4); 30 + 10 epochs, about
+#: 60 s per epoch of 400 frames on 2 cores (~40 min for such a scene).
 #: ``demo``: the ``cpu`` recipe cut to 10 + 3 minutes of wall clock, whatever the scene size
 #: (3 + 1 minutes left test poses ~0.5 m off, all below the node's default min_quality).
 PROFILES: dict[str, dict[str, Any]] = {
@@ -205,14 +211,14 @@ PROFILES: dict[str, dict[str, Any]] = {
     "cpu": {
         "input_width": 160, "input_height": 120, "batch_size": 8,
         "stage1_epochs": 30, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
-        "stage2_epochs": 10, "stage2_schedule": "cosine",
+        "stage2_epochs": 10, "stage2_schedule": "cosine", "stage2_lr_other": 1e-5,
         "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
         "shift_max_px": 24,
     },
     "demo": {
         "input_width": 160, "input_height": 120, "batch_size": 8,
         "stage1_epochs": 30, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
-        "stage2_epochs": 10, "stage2_schedule": "cosine",
+        "stage2_epochs": 10, "stage2_schedule": "cosine", "stage2_lr_other": 1e-5,
         "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
         "shift_max_px": 24,
         "stage1_time_budget_s": 600.0, "stage2_time_budget_s": 180.0,

@@ -199,7 +199,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         net = StructPoseNet(ModelConfig(input_width=cfg.input_width,
                                         input_height=cfg.input_height,
-                                        scene_kernel=cfg.scene_kernel))
+                                        scene_kernel=cfg.scene_kernel,
+                                        padding_mode=cfg.padding_mode))
         if cfg.backbone_weights:
             load_backbone_weights(net, cfg.backbone_weights)
             self.log(f"backbone initialised from {cfg.backbone_weights}")
