@@ -348,3 +348,18 @@ def test_train_with_holdout_chooses_the_solver_on_the_held_out_blocks(tmp_path, 
     assert "validation blocks only" in selection["sets"]["validation"]
     assert extra["solver"]["name"] in ("kabsch", "robust")
     assert any("<- chosen" in line for line in selection["table"])
+
+
+def test_train_with_holdout_but_no_held_out_frames_warns_and_keeps_the_solver(tmp_path,
+                                                                             capsys):
+    from structpose_ros.tools.cli import main
+
+    root = write_tiny_scene(tmp_path / "room", train_frames=8, test_frames=2, size=(64, 48))
+    out = tmp_path / "run"
+    assert main(["train", str(root), str(out), "--profile", "cpu", "--input-width", "64",
+                 "--input-height", "48", "--batch-size", "4", "--stage1-epochs", "1",
+                 "--stage2-epochs", "1", "--keep-checkpoints", "1", "--no-progress",
+                 "--holdout", "exclude"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the pose solver was not chosen (no validation frames with a pose" in err
+    assert load_checkpoint(out / "model.pt").extra["solver"]["name"] == "kabsch"

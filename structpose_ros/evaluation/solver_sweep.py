@@ -53,7 +53,7 @@ class SweepResult:
 def sweep(checkpoint: str, sources: dict[str, FrameSource],
           configs: Iterable[SolverConfig] | None = None, device: str = "cpu",
           progress: bool = True) -> SweepResult:
-    """Every candidate on every set's frames (poses required)."""
+    """Every candidate on every set's frames with a pose; ValueError when there are none."""
     configs = list(configs or candidates())
     reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
     pos: dict[str, dict[str, list[float]]] = {c.describe(): {} for c in configs}
@@ -63,9 +63,7 @@ def sweep(checkpoint: str, sources: dict[str, FrameSource],
                           disable=not progress):
             if frame.pose_cam_to_world is None:
                 continue
-            image, K_input = reloc.prepare(frame.rgb, frame.K)
-            out = reloc.net.network(image.to(reloc.device),
-                                    torch.from_numpy(K_input).float()[None].to(reloc.device))
+            out, _ = reloc.network_outputs(frame.rgb, frame.K)
             for config in configs:
                 sol = align(out, solver=config)
                 p, r = math.inf, math.inf
@@ -74,6 +72,9 @@ def sweep(checkpoint: str, sources: dict[str, FrameSource],
                     p, r = (float(v) for v in pose_errors(est, frame.pose_cam_to_world))
                 pos[config.describe()].setdefault(set_name, []).append(p)
                 rot[config.describe()].setdefault(set_name, []).append(r)
+    if not pos[configs[0].describe()]:
+        raise ValueError("no validation frames with a pose in "
+                         + "; ".join(src.describe() for src in sources.values()))
     med = {k: {s: float(np.median(v)) for s, v in d.items()} for k, d in pos.items()}
     med_rot = {k: {s: float(np.median(v)) for s, v in d.items()} for k, d in rot.items()}
     return SweepResult(configs, med, med_rot)

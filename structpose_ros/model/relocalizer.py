@@ -19,7 +19,7 @@ import torch
 from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
 from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from structpose_ros.model.config import KABSCH, SOLVERS, SolverConfig, SolverError
-from structpose_ros.model.network import STRIDE, StructPoseNet, align
+from structpose_ros.model.network import STRIDE, NetworkOutput, StructPoseNet, align
 
 _LOG = logging.getLogger("structpose_ros")
 
@@ -150,6 +150,16 @@ class Relocalizer:
         return image, K_input
 
     @torch.inference_mode()
+    def network_outputs(self, rgb: np.ndarray, K: np.ndarray) -> tuple[NetworkOutput, np.ndarray]:
+        """The network's outputs for one image (everything before the solver) and K_input."""
+        image, K_input = self.prepare(rgb, K)
+        image = image.to(self.device)
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        K_t = torch.from_numpy(K_input).float()[None].to(self.device)
+        return self.net.network(image, K_t), K_input
+
+    @torch.inference_mode()
     def predict(self, rgb: np.ndarray, K: np.ndarray, uniform_weights: bool = False
                 ) -> Prediction:
         """Pose of the camera that took ``rgb``.
@@ -169,12 +179,7 @@ class Relocalizer:
         Raises:
             InputError: the image or K is unusable (wrong dtype/shape, non-finite K, ...).
         """
-        image, K_input = self.prepare(rgb, K)
-        image = image.to(self.device)
-        if self.channels_last:
-            image = image.contiguous(memory_format=torch.channels_last)
-        K_t = torch.from_numpy(K_input).float()[None].to(self.device)
-        out = self.net.network(image, K_t)
+        out, K_input = self.network_outputs(rgb, K)
         sol = align(out, uniform_weights, self.solver)
         ok_b = bool(sol.ok[0])
         pose = np.full((4, 4), np.nan)

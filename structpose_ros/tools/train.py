@@ -59,8 +59,13 @@ def _select_solver(args: argparse.Namespace, model: Path, device: object) -> Non
     from structpose_ros.training.sources import FrameSource
 
     held = FrameSource(args.source, replace(source_config_from_args(args), holdout="only"))
-    chosen, table = select_solver(model, {"validation": held}, str(device),
-                                  not args.no_progress)
+    try:
+        chosen, table = select_solver(model, {"validation": held}, str(device),
+                                      not args.no_progress)
+    except ValueError as err:
+        print(f"structpose train: warning: the pose solver was not chosen ({err}); "
+              f"{model} keeps its configured solver", file=sys.stderr)
+        return
     print("pose solver chosen on the held-out validation blocks (median errors):")
     print("\n".join(table))
     print(f"stored in {model}: {chosen.describe()}")
