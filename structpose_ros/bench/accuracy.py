@@ -24,7 +24,7 @@
    errors (factors fitted on one half of the test frames and checked on the other, both
    ways; the coverage with the built-in factors is printed beside it).
 
-Full run: about 85 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
+Full run: about 76 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
 scene and 45 s per method, a smoke run of the whole harness in under 6 minutes whose numbers
 mean nothing.
 """
