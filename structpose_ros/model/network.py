@@ -141,10 +141,11 @@ class StructPoseNet(nn.Module):
             nn.Conv2d(w1, w2, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(w2, w3, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(w3, 1, 1))
-        if c.padding_mode != "zeros":
+        if c.padding_mode == "reflect":
             for m in self.modules():
-                if type(m) is nn.Conv2d and any(p > 0 for p in m.padding):
-                    m.padding_mode = c.padding_mode
+                if type(m) is nn.Conv2d and isinstance(m.padding, tuple) \
+                        and any(p > 0 for p in m.padding):
+                    m.padding_mode = "reflect"
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1),
                              persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1),
