@@ -248,9 +248,10 @@ def _evaluate_all(args: AccuracyOptions, scene: Path, trained: _Trained, dev: st
     rows: dict[str, list[Row]] = {}
     summaries: dict[str, dict[str, dict[str, Any]]] = {}
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    estimators = _estimators(trained, dev)   # each loads its checkpoint once
     for set_name, (split, holdout) in SETS.items():
         rows[set_name], summaries[set_name] = [], {}
-        for label, est, uniform, key in _estimators(trained, dev):
+        for label, est, uniform, key in estimators:
             est.name = label
             res = evaluate(est, FrameSource(scene, SourceConfig(split=split, holdout=holdout)),
                            progress=args.progress, uniform_weights=uniform)
@@ -338,6 +339,7 @@ def run(args: AccuracyOptions) -> int:
         jsonable,
     )
     from structpose_ros.model.relocalizer import select_device
+    from structpose_ros.training.config import profile
 
     t_start = time.perf_counter()
     spec = QUICK if args.quick else FULL
@@ -361,10 +363,10 @@ def run(args: AccuracyOptions) -> int:
     sweep_lines = _select_solver(args, info.root, trained, str(device))
     rows, summaries = _evaluate_all(args, info.root, trained, str(device))
     checks = _claims(summaries["test"])
+    cpu = profile("cpu").to_dict()
     changed = {k: v for k, v in trained.config.to_dict().items()
                if k not in ("stage1_epochs", "stage2_epochs", "seed", "save_geometry_model",
-                            "stage1_time_budget_s", "stage2_time_budget_s")
-               and v != profile_value(k)}
+                            "stage1_time_budget_s", "stage2_time_budget_s") and v != cpu[k]}
     lines = [f"scene: seed {args.seed}, {info.frames['train']} training frames; median gap to "
              "the nearest training frame:", *gap_lines,
              f"training: cpu profile{f' with {changed}' if changed else ''}, "
@@ -394,9 +396,3 @@ def run(args: AccuracyOptions) -> int:
     print(text)
     return 0
 
-
-def profile_value(name: str) -> Any:
-    """The cpu profile's value of a TrainConfig field."""
-    from structpose_ros.training.config import profile
-
-    return profile("cpu").to_dict()[name]

@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from structpose_ros.core.geometry import make_pose, pose_errors
-from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from structpose_ros.model.checkpoint import update_extra
 from structpose_ros.model.config import KABSCH, SolverConfig
 from structpose_ros.model.network import align
 from structpose_ros.model.relocalizer import Relocalizer
@@ -140,8 +140,7 @@ def select_solver(checkpoint: Path, sources: dict[str, FrameSource], device: str
 def store_solver(checkpoint: Path, solver: SolverConfig,
                  selection: dict[str, Any] | None = None) -> None:
     """Write ``solver`` (and how it was chosen) into the checkpoint's extra."""
-    ckpt = load_checkpoint(checkpoint)
-    extra = {**ckpt.extra, "solver": solver.to_dict()}
+    changes: dict[str, Any] = {"solver": solver.to_dict()}
     if selection is not None:
-        extra["solver_selection"] = selection
-    save_checkpoint(checkpoint, ckpt.build_network(), ckpt.camera, extra, half=ckpt.half)
+        changes["solver_selection"] = selection
+    update_extra(checkpoint, changes)

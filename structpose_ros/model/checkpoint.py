@@ -103,6 +103,13 @@ def save_checkpoint(path: str | Path, net: StructPoseNet, camera: CameraModel,
     return atomic_save(payload, path)
 
 
+def update_extra(path: str | Path, changes: dict[str, Any]) -> Path:
+    """Rewrite a checkpoint (atomically, same storage) with ``changes`` merged into its extra."""
+    ckpt = load_checkpoint(path)
+    return save_checkpoint(path, ckpt.build_network(), ckpt.camera, {**ckpt.extra, **changes},
+                           half=ckpt.half)
+
+
 def _stored(t: torch.Tensor, half: bool) -> torch.Tensor:
     """``t`` as stored: with ``half``, float16 for large float32 tensors that fit its range."""
     if half and t.dtype == torch.float32 and t.numel() >= HALF_MIN_ELEMENTS and \

@@ -33,23 +33,21 @@ from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 def write_scale(checkpoint_path: Path, scale: CovarianceScale, solver: str,
                 provenance: dict[str, Any]) -> None:
     """Store the factors of ``solver`` in the checkpoint's extra (rewritten atomically)."""
-    from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from structpose_ros.model.checkpoint import load_checkpoint, update_extra
 
-    ckpt = load_checkpoint(checkpoint_path)
-    extra = dict(ckpt.extra)
+    extra = load_checkpoint(checkpoint_path).extra
     stored = extra.get(CHECKPOINT_KEY)
     per_solver = dict(stored) if isinstance(stored, dict) else {}
     if "position" in per_solver or "rotation" in per_solver:   # the flat, kabsch-only form
         per_solver = {"kabsch": {k: per_solver[k] for k in ("position", "rotation")
                                  if k in per_solver}}
     per_solver[solver] = {"position": float(scale.position), "rotation": float(scale.rotation)}
-    extra[CHECKPOINT_KEY] = per_solver
     calibrations = extra.get("covariance_calibration")
     calibrations = dict(calibrations) if isinstance(calibrations, dict) and \
         "fit_bags" not in calibrations else {}
     calibrations[solver] = provenance
-    extra["covariance_calibration"] = calibrations
-    save_checkpoint(checkpoint_path, ckpt.build_network(), ckpt.camera, extra, half=ckpt.half)
+    update_extra(checkpoint_path, {CHECKPOINT_KEY: per_solver,
+                                   "covariance_calibration": calibrations})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
