@@ -48,6 +48,7 @@ setup(
         "console_scripts": [
             "structpose = structpose_ros.tools.cli:main",
             "relocalize = structpose_ros.node.main:main",
+            "relocalize_lifecycle = structpose_ros.node.main:main_lifecycle",
         ],
     },
 )

@@ -58,5 +58,70 @@
     debug_max_depth: 6.0
     # Seconds between /diagnostics messages. (read-only)
     diagnostics_period: 1.0
+    # /diagnostics says WARN when frames arrive but no pose was published for this long
+    # (seconds), with the refusal reasons and the quality seen.
+    diagnostics_no_pose_s: 10.0
+    # /diagnostics says ERROR when no image arrived for this long (seconds; from the start,
+    # too).
+    diagnostics_no_frames_s: 5.0
     # Seconds between two warnings for the same reason.
     log_throttle: 5.0
+    # An image that arrives before any CameraInfo of its frame_id waits this long (seconds) for
+    # one, then is refused as no_camera_info.
+    camera_info_wait_s: 0.5
+    # CameraInfo messages kept, one per frame_id, the least recently used evicted first (counted
+    # as camera_info_evicted). (read-only)
+    camera_info_cache_size: 16
+    # Also subscribe to depth (remap it), a depth image registered to the colour camera (same
+    # frame_id and field of view); measured depth replaces the predicted one where valid. A
+    # frame without a depth within depth_tolerance_s is posed from RGB alone (both counted).
+    # (read-only)
+    depth: false
+    # How depth arrives: raw = sensor_msgs/Image (16UC1 millimetres or 32FC1 metres) on depth;
+    # compressedDepth = sensor_msgs/CompressedImage (compressed_depth_image_transport, PNG) on
+    # <depth>/compressedDepth. (read-only)
+    depth_transport: raw
+    # Largest stamp difference (seconds) between an image and the depth paired with it.
+    depth_tolerance_s: 0.02
+    # Topic of the initial pose (geometry_msgs/PoseWithCovarianceStamped, base frame in
+    # map_frame) published on a ~/trigger_initial_pose call or by the automatic mode.
+    # (read-only)
+    initial_pose_topic: /initialpose
+    # A ~/trigger_initial_pose call fails (with the reason) when no frame passes min_quality
+    # within this many seconds.
+    initial_pose_timeout_s: 5.0
+    # Automatic mode: also publish an initial pose by itself, at most once per
+    # initial_pose_period_s, only above initial_pose_min_quality, only past the consistency
+    # gate, and only when it disagrees with the robot's estimate on robot_pose_topic.
+    initial_pose_auto: false
+    # Automatic mode: seconds between two initial poses at least.
+    initial_pose_period_s: 30.0
+    # Automatic mode: the quality a pose needs.
+    initial_pose_min_quality: 0.3
+    # Automatic mode: publish only when the pose is farther than this (metres) from the robot's
+    # estimate...
+    initial_pose_disagreement_m: 0.5
+    # ...or turned more than this (degrees).
+    initial_pose_disagreement_deg: 15.0
+    # The robot's own estimate of its base pose in map_frame
+    # (geometry_msgs/PoseWithCovarianceStamped; AMCL's /amcl_pose), read by the automatic mode;
+    # one older than 10 s counts as none. (read-only)
+    robot_pose_topic: /amcl_pose
+    # Consistency gate on ~/pose and ~/pose_with_covariance: off = every pose that passes
+    # min_quality is published; consecutive = published when the last k poses agree with each
+    # other; odom = published when it agrees with the last published pose moved by the odometry
+    # (odom subscribes to odom, nav_msgs/Odometry). Refusals count as rejected_inconsistent.
+    # (read-only)
+    gate: 'off'
+    # Gate: largest position disagreement (metres).
+    gate_position_m: 0.5
+    # Gate: largest rotation disagreement (degrees).
+    gate_rotation_deg: 15.0
+    # Gate: poses that must agree with each other (the consecutive mode, and the odom mode
+    # without an anchor or to replace one).
+    gate_consecutive: 3
+    # Gate, odom mode: position allowance per metre travelled since the anchor (odometry drift).
+    gate_drift: 0.1
+    # Gate, odom mode: largest stamp difference (seconds) between an image and the odometry
+    # message used for it.
+    odom_tolerance_s: 0.1

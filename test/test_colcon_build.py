@@ -43,6 +43,10 @@ def test_colcon_build_installs_a_relocalize_executable_that_reports_ready(worksp
     install = workspace / "install"
     exe = install / "structpose_ros" / "lib" / "structpose_ros" / "relocalize"
     assert exe.is_file()
+    lifecycle = exe.with_name("relocalize_lifecycle")
+    help_run = subprocess.run([str(lifecycle), "--help"], env=env, capture_output=True,
+                              text=True, timeout=60)
+    assert help_run.returncode == 0 and "lifecycle" in help_run.stdout, help_run.stderr
     share = install / "structpose_ros" / "share"
     assert (share / "ament_index" / "resource_index" / "packages" / "structpose_ros").is_file()
     params = share / "structpose_ros" / "config" / "relocalize.yaml"

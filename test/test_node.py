@@ -25,9 +25,9 @@ SCENE_TO_MAP = [1.0, -2.0, 0.5, 0.0, 0.0, np.sin(0.3), np.cos(0.3)]
 CAMERA_TO_BASE = [0.2, 0.0, 1.1, -0.5, 0.5, -0.5, 0.5]  # optical axes -> REP 103 base
 
 
-def start_node(tmp_path, checkpoint, name, **params):
+def start_node(tmp_path, checkpoint, name, ns=None, **params):
     env = ros_env()
-    ns = unique_namespace(name)
+    ns = ns or unique_namespace(name)
     params = {"model_path": str(checkpoint), "device": "cpu", "qos": "reliable",
               "min_quality": 0.0, **params}
     proc = NodeProcess.python_module(

@@ -32,7 +32,7 @@ def test_every_imported_package_is_an_exec_depend():
     for name in sorted(_imported_top_level_modules()):
         if name in PYTHON_KEYS:
             key = PYTHON_KEYS[name]
-        elif name == "rclpy" or name.endswith(("_msgs", "_interfaces")):
+        elif name == "rclpy" or name.endswith(("_msgs", "_srvs", "_interfaces")):
             key = name
         else:
             missing.append(f"{name} (unknown import: add it to PYTHON_KEYS and package.xml)")

@@ -217,7 +217,8 @@ class PoseNetEstimator:
         self.input_size = (self.camera.width, self.camera.height)
 
     @torch.inference_mode()
-    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
+    def __call__(self, rgb: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None = None
+                 ) -> Estimate:
         """Predict one frame (K is checked but a regressor does not use it)."""
         check_intrinsics(K)
         img = resize_rgb(rgb, self.input_size)

@@ -13,8 +13,9 @@
 3. Chooses the solver and its settings on both validation sets (near-path, far;
    :mod:`structpose_ros.evaluation.solver_sweep`) and stores the choice in model.pt.
 4. Evaluates on the test frames and on both validation sets: structpose with the chosen
-   solver and with the other one, uniform weights under the chosen solver, the geometry
-   stage alone, PnP-RANSAC on structpose's scene coordinates and PoseNet, plus structpose on
+   solver and with the other one, uniform weights under the chosen solver, the RGB-D mode
+   (the rendered depth in place of the predicted one where valid), the geometry stage
+   alone, PnP-RANSAC on structpose's scene coordinates and PoseNet, plus structpose on
    every 8th training frame (how much it overfits), and prints the claims on the test
    frames: structpose's medians at most half of PoseNet's, its 5 cm / 5
    deg and 10 cm / 10 deg shares at least PnP-RANSAC's and 5 cm / 5 deg at least 10%, learned
@@ -227,6 +228,8 @@ def _estimators(trained: _Trained, dev: str) -> list[tuple[str, Estimator, bool,
              name) for name in SOLVERS if name != default]
     out += [
         ("structpose, uniform weights", StructposeEstimator(model, dev, True), True, "uniform"),
+        ("structpose, measured depth (RGB-D)",
+         StructposeEstimator(model, dev, measured_depth=True), False, "rgbd"),
         ("structpose, geometry stage only",
          StructposeEstimator(_path(trained.result.geometry_path), dev), False, "geometry-only"),
         ("PnP-RANSAC on structpose coords", PnPEstimator(model, dev), False, "pnp"),

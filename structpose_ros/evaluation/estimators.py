@@ -47,7 +47,8 @@ class Estimator(Protocol):
     name: str
     input_size: tuple[int, int]
 
-    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:  # noqa: D102
+    def __call__(self, rgb: np.ndarray, K: np.ndarray,  # noqa: D102
+                 depth_m: np.ndarray | None = None) -> Estimate:
         ...
 
 
@@ -62,25 +63,31 @@ class StructposeEstimator:
     """The structpose model through :class:`Relocalizer` (the runtime path).
 
     ``uniform_weights`` runs the no-weighting ablation (all weights 1); ``solver`` as for
-    :class:`Relocalizer` (default: the checkpoint's).
+    :class:`Relocalizer` (default: the checkpoint's); ``measured_depth``: RGB-D, the frame's
+    measured depth replaces the predicted one where valid (``Relocalizer.predict``).
     ``covariance_scale``: the factors the node would publish the covariance with (the
     checkpoint's, else the built-in default); None for the ablation, which has no covariance.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
                  uniform_weights: bool = False, name: str | None = None,
-                 solver: SolverConfig | str | None = None) -> None:
+                 solver: SolverConfig | str | None = None, measured_depth: bool = False
+                 ) -> None:
         self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None, solver=solver)
         self.uniform_weights = uniform_weights
-        self.name = name or ("structpose (uniform weights)" if uniform_weights else "structpose")
+        self.measured_depth = measured_depth
+        self.name = name or ("structpose (uniform weights)" if uniform_weights else
+                             "structpose (measured depth)" if measured_depth else "structpose")
         self.input_size = self.reloc.input_size
         self.covariance_scale: CovarianceScale | None = None if uniform_weights else \
             resolve_covariance_scale(0.0, 0.0, self.reloc.checkpoint.extra,
                                      self.reloc.solver.name)[0]
 
-    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
-        """Predict one frame."""
-        pred = self.reloc.predict(rgb, K, uniform_weights=self.uniform_weights)
+    def __call__(self, rgb: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None = None
+                 ) -> Estimate:
+        """Predict one frame (with ``depth_m`` where ``measured_depth`` and it is given)."""
+        pred = self.reloc.predict(rgb, K, uniform_weights=self.uniform_weights,
+                                  depth=depth_m if self.measured_depth else None)
         return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
                         _maps(pred), None if self.uniform_weights else pred)
 
@@ -95,8 +102,9 @@ class PnPEstimator:
         self.name = name
         self.input_size = self.reloc.input_size
 
-    def __call__(self, rgb: np.ndarray, K: np.ndarray) -> Estimate:
-        """Predict one frame."""
+    def __call__(self, rgb: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None = None
+                 ) -> Estimate:
+        """Predict one frame (PnP uses no depth)."""
         pred = self.reloc.predict(rgb, K)
         res = pnp_ransac_pose(pred.scene_coords, pred.K_input, self.input_size[0], self.config)
         maps = _maps(pred)

@@ -141,7 +141,7 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
             continue
         gt = frame.pose_cam_to_world
         t0 = time.perf_counter()
-        est = estimator(frame.rgb, frame.K)
+        est = estimator(frame.rgb, frame.K, frame.depth_m)
         dt = time.perf_counter() - t0
         if est.ok:
             pos, rot = (float(v) for v in pose_errors(est.pose_cam_to_world, gt))

@@ -35,7 +35,8 @@ from structpose_ros.evaluation import metrics as mt
 class Predictor(Protocol):
     """What :func:`run_frames` calls (a :class:`~structpose_ros.model.relocalizer.Relocalizer`)."""
 
-    def predict(self, rgb: np.ndarray, K: np.ndarray) -> PosePrediction:  # noqa: D102
+    def predict(self, rgb: np.ndarray, K: np.ndarray, *,  # noqa: D102
+                depth: np.ndarray | None = None) -> PosePrediction:
         ...
 
 
@@ -63,16 +64,20 @@ class FrameResult:
 def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
                covariance_scale: CovarianceScale, min_quality: float,
                source: BagSourceConfig = DEFAULT_SOURCE, rectify_images: bool = False,
-               report: FrameReport | None = None, need_pose: bool = False
-               ) -> Iterator[FrameResult]:
+               report: FrameReport | None = None, need_pose: bool = False,
+               measured_depth: bool = False) -> Iterator[FrameResult]:
     """:class:`FrameResult` of every frame of ``bag``, in bag order.
 
     Frames and ground truth come as :func:`~structpose_ros.bag.frames.read_frames` gives
-    them (depth is not read); a damaged bag gives the frames before the damage, noted in
-    ``report``. ``need_pose``: only frames with ground truth (an error without any).
+    them; a damaged bag gives the frames before the damage, noted in ``report``.
+    ``need_pose``: only frames with ground truth (an error without any). ``measured_depth``:
+    RGB-D, the bag's depth (paired by stamp) replaces the predicted one where valid, and a
+    frame without depth is posed from RGB alone, as the node does; otherwise depth is not
+    read.
     """
     rectifier = Rectifier()
-    for frame in read_frames(bag, source, report, need_pose=need_pose, depth="ignore",
+    for frame in read_frames(bag, source, report, need_pose=need_pose,
+                             depth="expected" if measured_depth else "ignore",
                              keep_damaged=True):
         rgb = frame.rgb
         if has_distortion(frame.D):
@@ -82,7 +87,10 @@ def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
                     frame.pose_cam_to_world)
                 continue
             rgb = rectifier.rgb(rgb, frame.K, frame.D, frame.distortion_model)
-        pred = relocalizer.predict(rgb, frame.K)
+        depth = frame.depth_m if measured_depth else None
+        if depth is not None and has_distortion(frame.D):
+            depth = rectifier.depth(depth, frame.K, frame.D, frame.distortion_model)
+        pred = relocalizer.predict(rgb, frame.K, depth=depth)
         yield FrameResult(frame.stamp_ns, frame.frame_id, pred,
                           decide(pred, frames, covariance_scale, min_quality),
                           frame.pose_cam_to_world)

@@ -8,7 +8,7 @@ so that the latency benchmark can time them and the exported graph can stop befo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -204,6 +204,20 @@ class StructPoseNet(nn.Module):
         weights = self.weigh(scene_centred, cam)
         scene = scene_centred + self.scene_mean.view(1, 3, 1, 1)
         return NetworkOutput(scene, prox, prox_half, depth, cam, weights)
+
+    def with_measured_depth(self, out: NetworkOutput, depth_m: torch.Tensor,
+                            K_input: torch.Tensor) -> NetworkOutput:
+        """``out`` with a measured depth (B, 1, h, w) in metres where it is > 0 (RGB-D input).
+
+        The camera points become the measured depth along each cell's ray where valid, the
+        predicted one elsewhere. The weights stay those the weighting CNN gave the predicted
+        points (the input it was trained on): on the benchmark's validation frames, weighing
+        the measured points instead changed the median position error by under 1 % (README,
+        "RGB-D input") and costs a second pass of the weighting CNN.
+        """
+        depth = torch.where(depth_m > 0, depth_m.to(out.depth.dtype), out.depth)
+        rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(depth.dtype))
+        return replace(out, depth=depth, cam_coords=depth * rays)
 
     def forward(self, image: torch.Tensor, K_input: torch.Tensor,
                 uniform_weights: bool = False, solver: SolverConfig = KABSCH) -> NetworkOutput:

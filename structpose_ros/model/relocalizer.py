@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
+from structpose_ros.core.grid import block_median_depth
 from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from structpose_ros.model.config import KABSCH, SOLVERS, SolverConfig, SolverError
 from structpose_ros.model.network import STRIDE, NetworkOutput, StructPoseNet, align
@@ -52,6 +53,7 @@ class Prediction:
     K_output: np.ndarray       #: (3, 3) intrinsics of the output grid
     K_input: np.ndarray        #: (3, 3) intrinsics of the resized network input
     network_weights: np.ndarray  #: (h, w) float32 the weighting CNN's weights
+    measured_depth_share: float = 0.0  #: share of cells whose depth was measured (RGB-D)
 
 
 def select_device(device: str = "auto", log: Callable[[str], None] | None = None
@@ -131,14 +133,7 @@ class Relocalizer:
 
     def prepare(self, rgb: np.ndarray, K: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
         """Validate, resize to the network input and scale K: (image tensor, K_input)."""
-        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 \
-                or rgb.shape[2] != 3:
-            desc = (f"{rgb.dtype} array of shape {rgb.shape}" if isinstance(rgb, np.ndarray)
-                    else type(rgb).__name__)
-            raise InputError(f"image must be an HxWx3 uint8 RGB array, got {desc}")
-        h, w = rgb.shape[:2]
-        if h < 8 or w < 8:
-            raise InputError(f"image too small: {w}x{h} pixels")
+        h, w = _check_rgb(rgb)
         K = check_intrinsics(K)
         size = self.input_size
         if (w, h) != size:
@@ -150,24 +145,56 @@ class Relocalizer:
         return image, K_input
 
     @torch.inference_mode()
-    def network_outputs(self, rgb: np.ndarray, K: np.ndarray) -> tuple[NetworkOutput, np.ndarray]:
-        """The network's outputs for one image (everything before the solver) and K_input."""
+    def network_outputs(self, rgb: np.ndarray, K: np.ndarray,
+                        cells: np.ndarray | None = None) -> tuple[NetworkOutput, np.ndarray]:
+        """The network's outputs for one image (everything before the solver) and K_input.
+
+        ``cells``: measured depth on the output grid (:meth:`depth_cells`), replacing the
+        predicted depth where > 0.
+        """
         image, K_input = self.prepare(rgb, K)
         image = image.to(self.device)
         if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         K_t = torch.from_numpy(K_input).float()[None].to(self.device)
-        return self.net.network(image, K_t), K_input
+        out = self.net.network(image, K_t)
+        if cells is not None:
+            measured = torch.from_numpy(cells)[None, None].to(self.device)
+            out = self.net.with_measured_depth(out, measured, K_t)
+        return out, K_input
+
+    def depth_cells(self, depth: np.ndarray, rgb_size: tuple[int, int]) -> np.ndarray:
+        """Measured depth (metres) on the 1/8 output grid: the median of each cell's valid pixels.
+
+        ``depth`` is registered to the colour image (same field of view, any size); NaN, inf
+        and values <= 0 are invalid; a cell without a valid pixel is 0 (keeps the prediction).
+        """
+        if not isinstance(depth, np.ndarray) or depth.ndim != 2 or depth.shape[0] < 1 \
+                or not np.issubdtype(depth.dtype, np.floating):
+            desc = (f"{depth.dtype} array of shape {depth.shape}" if isinstance(depth, np.ndarray)
+                    else type(depth).__name__)
+            raise InputError(f"depth must be an HxW float array in metres, got {desc}")
+        h, w = depth.shape
+        aspect = rgb_size[1] / rgb_size[0]
+        if abs(w / h - aspect) > 0.02 * aspect:
+            raise InputError(f"depth is {w}x{h} (aspect {w / h:.3f}) but the colour image's "
+                             f"aspect is {aspect:.3f}: depth must be registered to the colour "
+                             "camera")
+        return block_median_depth(depth, self.input_size, STRIDE)
 
     @torch.inference_mode()
-    def predict(self, rgb: np.ndarray, K: np.ndarray, uniform_weights: bool = False
-                ) -> Prediction:
+    def predict(self, rgb: np.ndarray, K: np.ndarray, uniform_weights: bool = False,
+                depth: np.ndarray | None = None) -> Prediction:
         """Pose of the camera that took ``rgb``.
 
         Args:
             rgb: (H, W, 3) uint8 RGB image at any size.
             K: (3, 3) intrinsics of ``rgb`` at its own size (pixels).
             uniform_weights: align with all weights 1 (the no-weighting ablation).
+            depth: optional (H', W') float depth in metres registered to ``rgb`` (same field
+                of view, any size; NaN or <= 0 invalid). Each output cell takes the median of
+                its valid pixels (never an interpolation across holes) in place of the
+                predicted depth; cells without one keep the prediction.
 
         The quality figure is ``q = mean(w) * exp(-r / 0.10 m)``, where ``mean(w)`` is the
         mean weight the solver aligned with over all output cells (the share of the image the
@@ -179,7 +206,8 @@ class Relocalizer:
         Raises:
             InputError: the image or K is unusable (wrong dtype/shape, non-finite K, ...).
         """
-        out, K_input = self.network_outputs(rgb, K)
+        cells = None if depth is None else self.depth_cells(depth, _check_rgb(rgb))
+        out, K_input = self.network_outputs(rgb, K, cells)
         sol = align(out, uniform_weights, self.solver)
         ok_b = bool(sol.ok[0])
         pose = np.full((4, 4), np.nan)
@@ -203,7 +231,21 @@ class Relocalizer:
             scene_coords=scene.astype(np.float32), cam_coords=cam.astype(np.float32),
             weights=weights.astype(np.float32), endpoint_error_m=err.astype(np.float32),
             residual_rms_m=rms, K_output=output_intrinsics(K_input, STRIDE), K_input=K_input,
-            network_weights=out.weights[0, 0].float().cpu().numpy())
+            network_weights=out.weights[0, 0].float().cpu().numpy(),
+            measured_depth_share=0.0 if cells is None else float((cells > 0).mean()))
+
+
+def _check_rgb(rgb: np.ndarray) -> tuple[int, int]:
+    """(height, width) of a usable RGB image, else InputError."""
+    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 \
+            or rgb.shape[2] != 3:
+        desc = (f"{rgb.dtype} array of shape {rgb.shape}" if isinstance(rgb, np.ndarray)
+                else type(rgb).__name__)
+        raise InputError(f"image must be an HxWx3 uint8 RGB array, got {desc}")
+    h, w = rgb.shape[:2]
+    if h < 8 or w < 8:
+        raise InputError(f"image too small: {w}x{h} pixels")
+    return h, w
 
 
 def resolve_solver(solver: SolverConfig | str | None, checkpoint: Checkpoint) -> SolverConfig:

@@ -9,6 +9,7 @@ one of the :data:`INPUT_REASONS` keys, which the node counts and reports on
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection
 from typing import Any
 
@@ -35,11 +36,13 @@ DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
 #: Reason key -> what it means; the node counts refused frames per key.
 INPUT_REASONS: dict[str, str] = {
     "encoding": "Image.encoding is not one of " + ", ".join(COLOUR_ENCODINGS),
-    "image_size": "zero width or height, step shorter than a row, data length != "
-                  "step * height, or a negative stamp",
+    "image_size": "zero width or height, step shorter than a row, or data length != "
+                  "step * height",
+    "stamp": "the header stamp is negative",
     "no_camera_info": "no CameraInfo received yet for the image's frame_id",
-    "camera_info": "CameraInfo.k is not a finite pinhole matrix, CameraInfo.d is not finite, "
-                   "or CameraInfo's size differs from the image's",
+    "camera_info": "CameraInfo.k is not a finite pinhole matrix or is absurd (field of view, "
+                   "principal point), CameraInfo.d is not finite, or CameraInfo's size "
+                   "differs from the image's",
     "distortion": "non-zero distortion and rectify is false, or a distortion model that "
                   "cannot be rectified",
     "compressed": "a CompressedImage whose format is not jpeg or png (or compressedDepth "
@@ -104,13 +107,38 @@ def check_compressed(msg: CompressedImageLike) -> None:
         raise FrameRejected("compressed", "CompressedImage.data is empty")
 
 
+#: Field of view (degrees, each axis) a plausible camera has; K outside it is refused.
+FIELD_OF_VIEW_DEG = (1.0, 179.0)
+
+
+def _check_plausible(K: np.ndarray, width: int, height: int, frame_id: str) -> None:
+    """Refuse focal lengths outside :data:`FIELD_OF_VIEW_DEG` and far-off principal points.
+
+    A principal point more than one image size outside the image is refused; the reason is
+    short (no matrix dump).
+    """
+    lo, hi = (math.tan(math.radians(a) / 2) for a in FIELD_OF_VIEW_DEG)
+    for name, f, n in (("fx", K[0, 0], width), ("fy", K[1, 1], height)):
+        if n > 0 and not n / (2 * hi) <= f <= n / (2 * lo):
+            raise FrameRejected("camera_info", f"CameraInfo.k {name} = {f:.6g} px is absurd for "
+                                               f"{n} pixels (field of view outside "
+                                               f"{FIELD_OF_VIEW_DEG[0]:g}-{FIELD_OF_VIEW_DEG[1]:g}"
+                                               f" deg; frame {frame_id})")
+    for name, c, n in (("cx", K[0, 2], width), ("cy", K[1, 2], height)):
+        if n > 0 and not -n <= c <= 2 * n:
+            raise FrameRejected("camera_info", f"CameraInfo.k {name} = {c:.6g} px lies more "
+                                               f"than {n} pixels outside the image (frame "
+                                               f"{frame_id})")
+
+
 def check_camera_info(info: CameraInfoLike, width: int, height: int, frame_id: str
                       ) -> tuple[np.ndarray, np.ndarray, str]:
     """(K 3x3, D, distortion_model) of a CameraInfo for an image of ``width`` x ``height``.
 
     Refuses (reason ``camera_info``) a K that is not a finite pinhole matrix (fx, fy > 0,
-    second row starting with 0, last row 0 0 1), non-finite distortion coefficients, and a
-    CameraInfo whose width x height is set and differs from the image's.
+    second row starting with 0, last row 0 0 1), non-finite distortion coefficients, a
+    CameraInfo whose width x height is set and differs from the image's, and absurd
+    intrinsics (:data:`FIELD_OF_VIEW_DEG` and :func:`_check_plausible`).
     """
     k = np.asarray(list(info.k), dtype=np.float64)
     if k.size != 9:
@@ -128,6 +156,7 @@ def check_camera_info(info: CameraInfoLike, width: int, height: int, frame_id: s
     if info_size != (0, 0) and info_size != (width, height):
         raise FrameRejected("camera_info", f"CameraInfo is {info_size[0]}x{info_size[1]} but "
                                            f"the image is {width}x{height} (frame {frame_id})")
+    _check_plausible(K, width, height, frame_id)
     D = np.asarray(list(info.d), dtype=np.float64)
     if not np.all(np.isfinite(D)):
         raise FrameRejected("camera_info", f"CameraInfo.d has non-finite values {D.tolist()} "

@@ -21,6 +21,8 @@ CLOCK_TOPIC = "/clock"
 NODE_NAME = "relocalize"
 POSE_OUTPUT = "pose"
 POSE_WITH_COVARIANCE_OUTPUT = "pose_with_covariance"
+#: The std_srvs/Trigger service (private) that publishes one initial pose.
+TRIGGER_INITIAL_POSE = "trigger_initial_pose"
 #: Debug image outputs (under ``debug/``), one per map of a prediction.
 DEBUG_OUTPUTS = ("depth", "weights", "endpoint_error")
 

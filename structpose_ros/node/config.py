@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from structpose_ros.core.gate import GATE_MODES, GateConfig
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
 from structpose_ros.model.config import SOLVERS
@@ -28,6 +29,12 @@ TRANSPORT_CHOICES = {
     "raw": "sensor_msgs/Image on image",
     "compressed": "sensor_msgs/CompressedImage (jpeg or png) on <image>/compressed, the name "
                   "image_transport gives it (remap image, not image/compressed)",
+}
+#: Transports of the depth subscription: name -> what it subscribes.
+DEPTH_TRANSPORT_CHOICES = {
+    "raw": "sensor_msgs/Image (16UC1 millimetres or 32FC1 metres) on depth",
+    "compressedDepth": "sensor_msgs/CompressedImage (compressed_depth_image_transport, PNG) on "
+                       "<depth>/compressedDepth",
 }
 DEVICE_HELP = "auto (CUDA if available, else CPU) | cpu | cuda | cuda:N"
 
@@ -93,7 +100,57 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "~/debug/depth."),
     ParamSpec("diagnostics_period", 1.0, "Seconds between /diagnostics messages.",
               read_only=True),
+    ParamSpec("diagnostics_no_pose_s", 10.0, "/diagnostics says WARN when frames arrive but "
+              "no pose was published for this long (seconds), with the refusal reasons and "
+              "the quality seen."),
+    ParamSpec("diagnostics_no_frames_s", 5.0, "/diagnostics says ERROR when no image arrived "
+              "for this long (seconds; from the start, too)."),
     ParamSpec("log_throttle", 5.0, "Seconds between two warnings for the same reason."),
+    ParamSpec("camera_info_wait_s", 0.5, "An image that arrives before any CameraInfo of its "
+              "frame_id waits this long (seconds) for one, then is refused as no_camera_info."),
+    ParamSpec("camera_info_cache_size", 16, "CameraInfo messages kept, one per frame_id, the "
+              "least recently used evicted first (counted as camera_info_evicted).",
+              read_only=True),
+    ParamSpec("depth", False, "Also subscribe to depth (remap it), a depth image registered to "
+              "the colour camera (same frame_id and field of view); measured depth replaces "
+              "the predicted one where valid. A frame without a depth within "
+              "depth_tolerance_s is posed from RGB alone (both counted).", read_only=True),
+    ParamSpec("depth_transport", "raw", "How depth arrives: "
+              + "; ".join(f"{k} = {v}" for k, v in DEPTH_TRANSPORT_CHOICES.items()) + ".",
+              read_only=True),
+    ParamSpec("depth_tolerance_s", 0.02, "Largest stamp difference (seconds) between an "
+              "image and the depth paired with it."),
+    ParamSpec("initial_pose_topic", "/initialpose", "Topic of the initial pose "
+              "(geometry_msgs/PoseWithCovarianceStamped, base frame in map_frame) published "
+              "on a ~/trigger_initial_pose call or by the automatic mode.", read_only=True),
+    ParamSpec("initial_pose_timeout_s", 5.0, "A ~/trigger_initial_pose call fails (with the "
+              "reason) when no frame passes min_quality within this many seconds."),
+    ParamSpec("initial_pose_auto", False, "Automatic mode: also publish an initial pose by "
+              "itself, at most once per initial_pose_period_s, only above "
+              "initial_pose_min_quality, only past the consistency gate, and only when it "
+              "disagrees with the robot's estimate on robot_pose_topic."),
+    ParamSpec("initial_pose_period_s", 30.0, "Automatic mode: seconds between two initial "
+              "poses at least."),
+    ParamSpec("initial_pose_min_quality", 0.3, "Automatic mode: the quality a pose needs."),
+    ParamSpec("initial_pose_disagreement_m", 0.5, "Automatic mode: publish only when the pose "
+              "is farther than this (metres) from the robot's estimate..."),
+    ParamSpec("initial_pose_disagreement_deg", 15.0, "...or turned more than this (degrees)."),
+    ParamSpec("robot_pose_topic", "/amcl_pose", "The robot's own estimate of its base pose "
+              "in map_frame (geometry_msgs/PoseWithCovarianceStamped; AMCL's /amcl_pose), "
+              "read by the automatic mode; one older than 10 s counts as none.",
+              read_only=True),
+    ParamSpec("gate", "off", "Consistency gate on ~/pose and ~/pose_with_covariance: "
+              + "; ".join(f"{k} = {v}" for k, v in GATE_MODES.items())
+              + " (odom subscribes to odom, nav_msgs/Odometry). Refusals count as "
+              "rejected_inconsistent.", read_only=True),
+    ParamSpec("gate_position_m", 0.5, "Gate: largest position disagreement (metres)."),
+    ParamSpec("gate_rotation_deg", 15.0, "Gate: largest rotation disagreement (degrees)."),
+    ParamSpec("gate_consecutive", 3, "Gate: poses that must agree with each other (the "
+              "consecutive mode, and the odom mode without an anchor or to replace one)."),
+    ParamSpec("gate_drift", 0.1, "Gate, odom mode: position allowance per metre travelled "
+              "since the anchor (odometry drift)."),
+    ParamSpec("odom_tolerance_s", 0.1, "Gate, odom mode: largest stamp difference (seconds) "
+              "between an image and the odometry message used for it."),
 )
 SPECS = {p.name: p for p in PARAMETERS}
 
@@ -119,7 +176,28 @@ class NodeConfig:
     debug_raw: bool = False
     debug_max_depth: float = 6.0
     diagnostics_period: float = 1.0
+    diagnostics_no_pose_s: float = 10.0
+    diagnostics_no_frames_s: float = 5.0
     log_throttle: float = 5.0
+    camera_info_wait_s: float = 0.5
+    camera_info_cache_size: int = 16
+    depth: bool = False
+    depth_transport: str = "raw"
+    depth_tolerance_s: float = 0.02
+    initial_pose_topic: str = "/initialpose"
+    initial_pose_timeout_s: float = 5.0
+    initial_pose_auto: bool = False
+    initial_pose_period_s: float = 30.0
+    initial_pose_min_quality: float = 0.3
+    initial_pose_disagreement_m: float = 0.5
+    initial_pose_disagreement_deg: float = 15.0
+    robot_pose_topic: str = "/amcl_pose"
+    gate: str = "off"
+    gate_position_m: float = 0.5
+    gate_rotation_deg: float = 15.0
+    gate_consecutive: int = 3
+    gate_drift: float = 0.1
+    odom_tolerance_s: float = 0.1
 
     @classmethod
     def from_parameters(cls, values: dict[str, Any]) -> "NodeConfig":
@@ -138,6 +216,11 @@ class NodeConfig:
         return RobotFrames(transform_from_list(self.scene_to_map, "scene_to_map"),
                            transform_from_list(self.camera_to_base, "camera_to_base")
                            if self.camera_to_base else None)
+
+    def gate_config(self) -> GateConfig:
+        """The consistency gate's settings."""
+        return GateConfig(self.gate, self.gate_position_m, self.gate_rotation_deg,
+                          self.gate_consecutive, self.gate_drift)
 
     def require_model(self) -> None:
         """ConfigError unless ``model_path`` is set."""
@@ -208,26 +291,11 @@ def _transform(name: str, value: Any, allow_empty: bool) -> tuple[float, ...]:
     return tuple(float(v) for v in values)
 
 
-def _qos(name: str, value: Any) -> str:
-    value = _string(name, value)
-    if value not in QOS_CHOICES:
-        raise ConfigError(f"parameter {name} must be one of {list(QOS_CHOICES)}, got {value!r}")
-    return value
-
-
 def _solver(name: str, value: Any) -> str:
     value = _string(name, value)
     if value not in ("", *SOLVERS):
         raise ConfigError(f"parameter {name} must be '' (the checkpoint's) or one of "
                           f"{list(SOLVERS)}, got {value!r}")
-    return value
-
-
-def _transport(name: str, value: Any) -> str:
-    value = _string(name, value)
-    if value not in TRANSPORT_CHOICES:
-        raise ConfigError(f"parameter {name} must be one of {list(TRANSPORT_CHOICES)}, got "
-                          f"{value!r}")
     return value
 
 
@@ -245,14 +313,37 @@ def _non_negative(name: str, value: Any) -> float:
     return value
 
 
+def _count(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ConfigError(f"parameter {name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _topic(name: str, value: Any) -> str:
+    value = _string(name, value)
+    if not value or any(c.isspace() for c in value):
+        raise ConfigError(f"parameter {name} must be a topic name, got {value!r}")
+    return value
+
+
+def _choice(choices: Any) -> Any:
+    def check(name: str, value: Any) -> str:
+        value = _string(name, value)
+        if value not in choices:
+            raise ConfigError(f"parameter {name} must be one of {list(choices)}, got "
+                              f"{value!r}")
+        return value
+    return check
+
+
 _CHECKS = {
     "model_path": _string,
     "device": _device,
     "map_frame": _frame,
     "scene_to_map": lambda n, v: _transform(n, v, allow_empty=False),
     "camera_to_base": lambda n, v: _transform(n, v, allow_empty=True),
-    "qos": _qos,
-    "image_transport": _transport,
+    "qos": _choice(QOS_CHOICES),
+    "image_transport": _choice(TRANSPORT_CHOICES),
     "solver": _solver,
     "min_quality": _unit,
     "position_covariance_scale": _non_negative,
@@ -263,7 +354,28 @@ _CHECKS = {
     "debug_raw": _flag,
     "debug_max_depth": _positive,
     "diagnostics_period": _positive,
+    "diagnostics_no_pose_s": _positive,
+    "diagnostics_no_frames_s": _positive,
     "log_throttle": _non_negative,
+    "camera_info_wait_s": _non_negative,
+    "camera_info_cache_size": _count,
+    "depth": _flag,
+    "depth_transport": _choice(DEPTH_TRANSPORT_CHOICES),
+    "depth_tolerance_s": _non_negative,
+    "initial_pose_topic": _topic,
+    "initial_pose_timeout_s": _positive,
+    "initial_pose_auto": _flag,
+    "initial_pose_period_s": _non_negative,
+    "initial_pose_min_quality": _unit,
+    "initial_pose_disagreement_m": _positive,
+    "initial_pose_disagreement_deg": _positive,
+    "robot_pose_topic": _topic,
+    "gate": _choice(GATE_MODES),
+    "gate_position_m": _positive,
+    "gate_rotation_deg": _positive,
+    "gate_consecutive": _count,
+    "gate_drift": _non_negative,
+    "odom_tolerance_s": _non_negative,
 }
 assert set(_CHECKS) == set(SPECS), "every parameter needs a check"
 
@@ -273,6 +385,56 @@ def check_parameter(name: str, value: Any) -> Any:
     if name not in _CHECKS:
         raise ConfigError(f"unknown parameter {name!r}; known: {sorted(SPECS)}")
     return _CHECKS[name](name, value)
+
+
+def _edit_distance(a: str, b: str) -> int:
+    """Levenshtein distance between two names."""
+    prev = list(range(len(b) + 1))
+    for i, ca in enumerate(a, 1):
+        cur = [i]
+        for j, cb in enumerate(b, 1):
+            cur.append(min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (ca != cb)))
+        prev = cur
+    return prev[-1]
+
+
+def unknown_parameters(names: Any) -> tuple[list[str], list[str]]:
+    """(errors, warnings) for parameter names the node does not know.
+
+    A name within edit distance 2 of a known one is a typo (an error naming the known one);
+    other unknown names are warned about (a shared ``/**`` params file carries other nodes'
+    keys). ROS's own ``use_sim_time`` etc. are not unknown.
+    """
+    errors, warnings = [], []
+    for name in sorted(n for n in set(names) - set(SPECS)
+                       if n.split(".")[0] not in ROS_PARAMETERS):
+        close = sorted(SPECS, key=lambda k: _edit_distance(name, k))[0]
+        if _edit_distance(name, close) <= 2:
+            errors.append(f"unknown parameter {name!r}: did you mean {close!r}?")
+        else:
+            warnings.append(f"parameter {name!r} is not one of this node's (ignored)")
+    return errors, warnings
+
+
+#: Parameters rclpy itself may declare or pass to every node.
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service", "qos_overrides")
+
+
+def help_text(executable: str = "relocalize") -> str:
+    """``--help``: usage and every parameter with its default and description."""
+    import textwrap
+
+    lines = [f"usage: {executable} [--ros-args -p NAME:=VALUE ... | --params-file FILE]",
+             "", "Camera pose in the map from one RGB image (structpose_ros). Parameters "
+             "(read-only ones are fixed at start):", ""]
+    for spec in PARAMETERS:
+        ro = ", read-only" if spec.read_only else ""
+        lines.append(f"  {spec.name} (default {spec.default!r}{ro})")
+        lines += textwrap.wrap(spec.description, 88, initial_indent="      ",
+                               subsequent_indent="      ", break_on_hyphens=False)
+    lines += ["", "Example: relocalize --ros-args -p model_path:=model.pt -r image:=/camera/"
+              "color/image_raw -r camera_info:=/camera/color/camera_info"]
+    return "\n".join(lines)
 
 
 def parameters_yaml(node_name: str = "relocalize") -> str:

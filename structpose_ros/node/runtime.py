@@ -7,14 +7,80 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter, deque
-from collections.abc import Iterable
+from collections import Counter, OrderedDict, deque
+from collections.abc import Hashable, Iterable
 from dataclasses import asdict, dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
 
+from structpose_ros.node.health import HealthInput
+
 T = TypeVar("T")
+KeyT = TypeVar("KeyT", bound=Hashable)
+
+
+class BoundedCache(Generic[KeyT, T]):
+    """A least-recently-used map of at most ``size`` entries (e.g. CameraInfo per frame_id)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.evicted = 0
+        self._items: OrderedDict[KeyT, T] = OrderedDict()
+
+    def put(self, key: KeyT, value: T) -> None:
+        """Store ``value`` under ``key``, evicting the least recently used beyond ``size``."""
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+            self.evicted += 1
+
+    def get(self, key: KeyT) -> T | None:
+        """The value under ``key`` (now the most recently used), or None."""
+        if key not in self._items:
+            return None
+        self._items.move_to_end(key)
+        return self._items[key]
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class StampedStore(Generic[T]):
+    """The last ``size`` stamped messages of a topic (depth, odometry), found by stamp.
+
+    Thread-safe: the subscription callback adds, the worker looks up (and may wait).
+    """
+
+    def __init__(self, size: int = 30) -> None:
+        self._cond = threading.Condition()
+        self._items: deque[tuple[int, T]] = deque(maxlen=size)
+
+    def add(self, stamp_ns: int, item: T) -> None:
+        """Store a message with its header stamp."""
+        with self._cond:
+            self._items.append((stamp_ns, item))
+            self._cond.notify_all()
+
+    def nearest(self, stamp_ns: int, tolerance_ns: int, wait_s: float = 0.0
+                ) -> tuple[int, T] | None:
+        """(stamp, message) nearest ``stamp_ns`` within ``tolerance_ns``, or None.
+
+        Waits up to ``wait_s`` for one to arrive when none is there yet (a depth image
+        often arrives just after its colour image).
+        """
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            while True:
+                best = min(self._items, key=lambda it: abs(it[0] - stamp_ns), default=None)
+                if best is not None and abs(best[0] - stamp_ns) <= tolerance_ns:
+                    return best
+                newest = self._items[-1][0] if self._items else None
+                left = deadline - time.monotonic()
+                if left <= 0 or (newest is not None and newest > stamp_ns + tolerance_ns):
+                    return None
+                self._cond.wait(left)
 
 
 class NewestFrameBuffer(Generic[T]):
@@ -128,12 +194,20 @@ class NodeStats:
         self._arrivals: deque[float] = deque()
         self._rate_window = rate_window_s
         self.last_quality = float("nan")
+        self.started = time.monotonic()
+        self.last_frame: float | None = None
+        self.last_publish: float | None = None
+        self.refused_since_publish: Counter[str] = Counter()
+        self.qualities_since_publish: deque[float] = deque(maxlen=window)
+        self.model_failed = ""
+        self.counts: Counter[str] = Counter()  # other events, reported under their own name
 
     def count_received(self, now: float | None = None) -> None:
         """One Image message arrived."""
         now = time.monotonic() if now is None else now
         with self._lock:
             self.received += 1
+            self.last_frame = now
             self._arrivals.append(now)
             while self._arrivals and now - self._arrivals[0] > self._rate_window:
                 self._arrivals.popleft()
@@ -142,6 +216,7 @@ class NodeStats:
         """One frame refused for ``reason``."""
         with self._lock:
             self.rejected[reason] += 1
+            self.refused_since_publish[reason] += 1
 
     def count_dropped(self) -> None:
         """One valid frame replaced by a newer one before processing."""
@@ -154,12 +229,29 @@ class NodeStats:
             self.processed += 1
             self.model_ms.append(model_ms)
             self.last_quality = quality
+            self.qualities_since_publish.append(quality)
+            self.model_failed = ""
 
     def count_published(self, processing_ms: float) -> None:
         """A pose was published ``processing_ms`` after its image arrived."""
         with self._lock:
             self.published += 1
             self.processing_ms.append(processing_ms)
+            self.last_publish = time.monotonic()
+            self.refused_since_publish.clear()
+            self.qualities_since_publish.clear()
+
+    def count(self, event: str) -> None:
+        """One more ``event`` (reported as its own key, e.g. ``frames_rgbd``)."""
+        with self._lock:
+            self.counts[event] += 1
+
+    def model_error(self, message: str) -> None:
+        """The model failed on a frame (ERROR on /diagnostics until it runs again)."""
+        with self._lock:
+            self.rejected["model_error"] += 1
+            self.refused_since_publish["model_error"] += 1
+            self.model_failed = message
 
     def add_stage_time(self, stage: str, ms: float) -> None:
         """Time (ms) one frame spent in a named stage (reported as ``stage_<name>_ms``)."""
@@ -170,6 +262,7 @@ class NodeStats:
         """A processed frame scored below min_quality."""
         with self._lock:
             self.low_quality += 1
+            self.refused_since_publish["low_quality"] += 1
 
     def input_rate_hz(self, now: float | None = None) -> float:
         """Image arrivals per second over the last ``rate_window_s`` seconds."""
@@ -204,4 +297,14 @@ class NodeStats:
                 out[f"stage_{stage}_ms_mean"] = f"{WindowSummary.of(values).mean:.2f}"
             for reason in reasons:
                 out[f"rejected_{reason}"] = str(self.rejected[reason])
+            out.update({k: str(v) for k, v in sorted(self.counts.items())})
         return out
+
+    def health_input(self, now: float, rejected_since_report: int, camera_mismatch: str
+                     ) -> HealthInput:
+        """A consistent snapshot for :func:`structpose_ros.node.health.health`."""
+        with self._lock:
+            return HealthInput(now, self.started, self.last_frame, self.last_publish,
+                               Counter(self.refused_since_publish),
+                               tuple(self.qualities_since_publish), rejected_since_report,
+                               self.model_failed, camera_mismatch)

@@ -49,6 +49,7 @@ class RelocalizeClient:
             if transport == "raw" else \
             self.node.create_publisher(CompressedImage, f"{image_topic}/compressed", RELIABLE_10)
         self.info_pub = self.node.create_publisher(CameraInfo, info_topic, RELIABLE_10)
+        self._extra_pubs: dict[str, Any] = {}
         self._cond = threading.Condition()
         self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
         out_qos = reliable(queue_depth)
@@ -135,6 +136,41 @@ class RelocalizeClient:
                               kwargs.pop("distortion_model", "plumb_bob"))
         return self.send_image(rgb, stamp_ns, frame_id, **kwargs)
 
+    def send_depth(self, depth_m: np.ndarray, stamp_ns: int, frame_id: str, topic: str,
+                   encoding: str = "32FC1") -> None:
+        """Publish a depth image on ``topic``: 32FC1 metres (NaN invalid) or 16UC1 mm (0)."""
+        if topic not in self._extra_pubs:
+            self._extra_pubs[topic] = self.node.create_publisher(Image, topic, RELIABLE_10)
+        arr = depth_m.astype(np.float32) if encoding == "32FC1" else \
+            np.where(np.isfinite(depth_m), np.round(depth_m * 1000), 0).astype(np.uint16)
+        self._extra_pubs[topic].publish(numpy_to_image(arr, encoding, Image, stamp=stamp_ns,
+                                                       frame_id=frame_id))
+
+    def publisher(self, msg_type: type, topic: str) -> Any:
+        """A reliable publisher of ``msg_type`` on ``topic`` (created once)."""
+        if topic not in self._extra_pubs:
+            self._extra_pubs[topic] = self.node.create_publisher(msg_type, topic, RELIABLE_10)
+        return self._extra_pubs[topic]
+
+    def subscribe(self, msg_type: type, topic: str) -> None:
+        """Also record ``topic`` (absolute name), read with :meth:`messages`."""
+        self.subs.append(self.node.create_subscription(msg_type, topic, self._collector(topic),
+                                                       reliable(100)))
+
+    def call(self, srv_type: type, name: str, request: Any, timeout: float) -> Any | None:
+        """Call service ``name`` and wait for the answer (None when none within timeout)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=min(timeout, 10.0)):
+                return None
+            future = client.call_async(request)
+            deadline = time.monotonic() + timeout
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            return future.result() if future.done() else None
+        finally:
+            self.node.destroy_client(client)
+
     # -- receiving -------------------------------------------------------------------------
     def messages(self, suffix: str) -> list[tuple[float, Any]]:
         """(receive time, message) of ``<node_name>/<suffix>`` (or an absolute topic)."""
@@ -163,13 +199,20 @@ class RelocalizeClient:
                              timeout)
 
     def diagnostics(self) -> dict[str, str]:
-        """Key/values of the node's latest /diagnostics status ({} when none yet)."""
+        """Key/values of the node's latest /diagnostics status ({} when none yet).
+
+        The status's level (0 OK, 1 WARN, 2 ERROR) and message are under ``_level`` and
+        ``_message``.
+        """
         name = f"{self.node_name}: relocalization"
         with self._cond:
             for _, msg in reversed(self.received[tp.DIAGNOSTICS_TOPIC]):
                 for status in msg.status:
                     if status.name == name:
-                        return {kv.key: kv.value for kv in status.values}
+                        return {"_level": str(ord(status.level) if isinstance(
+                                    status.level, bytes) else int(status.level)),
+                                "_message": status.message,
+                                **{kv.key: kv.value for kv in status.values}}
         return {}
 
     def wait_diagnostics(self, predicate: Callable[[dict[str, str]], bool], timeout: float

@@ -69,6 +69,13 @@ def main(argv: list[str] | None = None) -> int:
         name = f"{argv[0]} {argv[1]}"
     if name not in COMMANDS:
         subs = [c for c in COMMANDS if c.startswith(name + " ")]
+        if subs and len(argv) > 1 and argv[1] in ("-h", "--help"):
+            print(f"usage: structpose {name} {{{','.join(c.split(' ', 1)[1] for c in subs)}}}"
+                  " ...\n")
+            for c in subs:
+                print(f"  {c.split(' ', 1)[1]:10s} {COMMANDS[c][1]}")
+            print(f"\nrun 'structpose {name} COMMAND --help' for its options")
+            return 0
         if subs:
             parser.exit(2, f"structpose {name}: needs one of: "
                            f"{', '.join(c.split(' ', 1)[1] for c in subs)}\n")

@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pnp-threshold-px", type=float, default=0.0,
                         help="PnP inlier threshold in input pixels (default: 10 px at 640 wide, "
                              "scaled)")
+    parser.add_argument("--measured-depth", action="store_true",
+                        help="RGB-D: the frames' measured depth replaces the predicted one where "
+                             "valid (structpose only; the source must have depth)")
     parser.add_argument("--solver", choices=("", *SOLVERS), default="",
                         help="structpose pose solver (default: the checkpoint's)")
     parser.add_argument("--out", type=Path, default=None, help="output folder")
@@ -51,13 +54,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weights: bool = False,
-                    device: str = "cpu", pnp_threshold_px: float = 0.0, solver: str = ""
-                    ) -> Estimator:
+                    device: str = "cpu", pnp_threshold_px: float = 0.0, solver: str = "",
+                    measured_depth: bool = False) -> Estimator:
     """The estimator a checkpoint and the flags describe."""
     from structpose_ros.baselines.pnp import PnPConfig
     from structpose_ros.baselines.posenet import PoseNetEstimator, is_posenet_checkpoint
     from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
 
+    if measured_depth and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
+        raise ValueError("--measured-depth applies to structpose checkpoints with --method "
+                         "structpose only")
     if is_posenet_checkpoint(checkpoint):
         if method != "structpose" or uniform_weights:
             raise ValueError(f"{checkpoint}: a PoseNet checkpoint has no scene coordinates or "
@@ -68,7 +74,7 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
             raise ValueError("--uniform-weights does not apply to --method pnp")
         return PnPEstimator(checkpoint, device, PnPConfig(reprojection_error_px=pnp_threshold_px))
     return StructposeEstimator(checkpoint, device, uniform_weights=uniform_weights,
-                               solver=solver)
+                               solver=solver, measured_depth=measured_depth)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -85,14 +91,17 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         estimator = build_estimator(args.checkpoint, args.method, args.uniform_weights,
-                                    args.device, args.pnp_threshold_px, args.solver)
-        source = FrameSource(args.source, source_config_from_args(args, depth="expected"))
+                                    args.device, args.pnp_threshold_px, args.solver,
+                                    args.measured_depth)
+        source = FrameSource(args.source, source_config_from_args(
+            args, depth="required" if args.measured_depth else "expected"))
         print(f"structpose evaluate: {estimator.name} on {source.describe()}")
         result = evaluate(estimator, source, progress=not args.no_progress,
                           uniform_weights=args.uniform_weights)
         print("\n".join(source.report_lines()))
         variant = "-uniform" if args.uniform_weights else ("-pnp" if args.method == "pnp" else "")
         variant += f"-{args.solver}" if args.solver and args.method != "pnp" else ""
+        variant += "-rgbd" if args.measured_depth else ""
         out = args.out or (args.checkpoint.resolve().parent
                            / f"eval-{args.source.resolve().stem}{variant}")
         paths = write_outputs(result, out, examples=args.examples)

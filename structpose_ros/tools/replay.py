@@ -92,6 +92,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="as the node's solver (default: the checkpoint's)")
     parser.add_argument("--rectify", action="store_true",
                         help="undistort frames with non-zero distortion (else skipped)")
+    parser.add_argument("--measured-depth", action="store_true",
+                        help="RGB-D: the bag's depth topic (registered to the colour camera, "
+                             "paired by stamp) replaces the predicted depth where valid; frames "
+                             "without depth are posed from RGB alone")
     parser.add_argument("--no-debug", action="store_true", help="do not write debug images")
     add_bag_arguments(parser)
 
@@ -144,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         for result in tqdm(run_frames(relocalizer, args.bag, frames, scale, config.min_quality,
-                                      bag_config_from_args(args), config.rectify, report),
+                                      bag_config_from_args(args), config.rectify, report,
+                                      measured_depth=args.measured_depth),
                            desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
             write_result(writer, result, config, frames, debug)
             result.prediction = None  # keep memory flat: the summary needs poses only
