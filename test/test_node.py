@@ -182,6 +182,8 @@ def _malformed_image(rng, kind, good):
         msg.step = int(rng.integers(0, 3 * w))
     elif kind == "data_length":
         data = data[:int(rng.integers(0, len(data)))] if rng.random() < 0.5 else data + b"\0" * 7
+    elif kind == "negative_stamp":
+        msg.header.stamp.sec = -int(rng.integers(1, 1000))
     msg.data = data
     return msg
 
@@ -189,7 +191,7 @@ def _malformed_image(rng, kind, good):
 REASON_OF = {"encoding": "encoding", "size_zero": "image_size", "step_short": "image_size",
              "data_length": "image_size", "camera_info_nan": "camera_info",
              "camera_info_size": "camera_info", "distortion": "distortion",
-             "no_camera_info": "no_camera_info"}
+             "no_camera_info": "no_camera_info", "negative_stamp": "stamp"}
 
 
 def test_300_malformed_messages_are_each_counted_and_a_good_frame_still_yields_a_pose(

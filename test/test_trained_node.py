@@ -145,3 +145,25 @@ def test_wrong_images_score_below_min_quality_and_publish_no_pose(trained, tmp_p
         proc.stop()
     assert all(q < DEFAULT_MIN_QUALITY for q in offline.values()), offline
     assert max(good.values()) >= DEFAULT_MIN_QUALITY
+
+
+def test_measured_depth_does_not_lose_on_held_out_frames(trained):
+    """RGB-D against RGB on the same frames (the gain is printed; see README, "RGB-D input").
+
+    How much measured depth gains depends on which branch limits the model: on the full
+    benchmark's model (depth-limited) it cut the validation median by a third; a short demo
+    model is limited by its scene coordinates as much, and gains little. It must not lose.
+    """
+    from structpose_ros.core.geometry import pose_errors
+
+    reloc = Relocalizer(trained["model"], device="cpu")
+    errors: dict[str, list[float]] = {"rgb": [], "rgbd": []}
+    for frame in read_frames(trained["test_bag"], depth="required"):
+        for mode, depth in (("rgb", None), ("rgbd", frame.depth_m)):
+            pred = reloc.predict(frame.rgb, frame.K, depth=depth)
+            errors[mode].append(float(pose_errors(pred.pose_cam_to_world,
+                                                  frame.pose_cam_to_world)[0]))
+    rgb, rgbd = np.median(errors["rgb"]), np.median(errors["rgbd"])
+    print(f"median position error over {len(errors['rgb'])} held-out frames: RGB {rgb:.3f} m, "
+          f"RGB-D {rgbd:.3f} m")
+    assert rgbd <= 1.05 * rgb

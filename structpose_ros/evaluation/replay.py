@@ -26,9 +26,10 @@ from structpose_ros.core.covariance import (
     covariance_coverage,
     pose_error_vectors,
 )
+from structpose_ros.core.gate import ConsistencyGate, GateConfig
 from structpose_ros.core.geometry import pose_errors
 from structpose_ros.core.publish import PosePrediction, PublishDecision, decide
-from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.core.robot_frames import RobotFrames, RobotPose
 from structpose_ros.evaluation import metrics as mt
 
 
@@ -54,6 +55,7 @@ class FrameResult:
     prediction: PosePrediction | None
     decision: PublishDecision
     gt: np.ndarray | None
+    gated: RobotPose | None = None  # the pose the consistency gate refused, if it did
 
     @property
     def reason(self) -> str:
@@ -65,7 +67,8 @@ def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
                covariance_scale: CovarianceScale, min_quality: float,
                source: BagSourceConfig = DEFAULT_SOURCE, rectify_images: bool = False,
                report: FrameReport | None = None, need_pose: bool = False,
-               measured_depth: bool = False) -> Iterator[FrameResult]:
+               measured_depth: bool = False, gate: GateConfig | None = None
+               ) -> Iterator[FrameResult]:
     """:class:`FrameResult` of every frame of ``bag``, in bag order.
 
     Frames and ground truth come as :func:`~structpose_ros.bag.frames.read_frames` gives
@@ -73,9 +76,11 @@ def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
     ``need_pose``: only frames with ground truth (an error without any). ``measured_depth``:
     RGB-D, the bag's depth (paired by stamp) replaces the predicted one where valid, and a
     frame without depth is posed from RGB alone, as the node does; otherwise depth is not
-    read.
+    read. ``gate``: the node's consistency gate on the published poses (its ``odom`` mode
+    takes the bag's ground truth as ideal odometry: an upper bound of what odometry gives).
     """
     rectifier = Rectifier()
+    checker = ConsistencyGate(gate) if gate is not None else None
     for frame in read_frames(bag, source, report, need_pose=need_pose,
                              depth="expected" if measured_depth else "ignore",
                              keep_damaged=True):
@@ -91,9 +96,17 @@ def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
         if depth is not None and has_distortion(frame.D):
             depth = rectifier.depth(depth, frame.K, frame.D, frame.distortion_model)
         pred = relocalizer.predict(rgb, frame.K, depth=depth)
-        yield FrameResult(frame.stamp_ns, frame.frame_id, pred,
-                          decide(pred, frames, covariance_scale, min_quality),
-                          frame.pose_cam_to_world)
+        decision = decide(pred, frames, covariance_scale, min_quality)
+        gated = None
+        if checker is not None and decision.pose is not None:
+            gt = frame.pose_cam_to_world
+            odom = frames.base_in_map(gt) if gt is not None else None
+            passed, why = checker.check(decision.pose.base_in_map, odom)
+            if not passed:
+                gated = decision.pose
+                decision = PublishDecision(None, None, "inconsistent", why)
+        yield FrameResult(frame.stamp_ns, frame.frame_id, pred, decision,
+                          frame.pose_cam_to_world, gated)
 
 
 @dataclass
@@ -107,6 +120,7 @@ class Summary:
     within_5cm_5deg: float        # share of all frames (unposed ones count as failures)
     covariance_coverage_95: float  # share of posed frames inside their 95% position ellipsoid
     rotation_coverage_95: float    # the same for the rotation block
+    gate: str = ""                 # what the consistency gate stopped, when one ran
 
     def table(self) -> str:
         """Plain-text table."""
@@ -119,6 +133,8 @@ class Summary:
                                                     "posed frames"),
                 ("inside 95% ellipsoid (rotation)", f"{self.rotation_coverage_95:.1%} of "
                                                     "posed frames")]
+        if self.gate:
+            rows.append(("consistency gate", self.gate))
         width = max(len(k) for k, _ in rows)
         text = "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
         if self.frames == 0:
@@ -126,6 +142,30 @@ class Summary:
                      "pose source with --pose-topic TOPIC, or --tf-world-frame FRAME and "
                      "--tf-camera-frame FRAME)")
         return text
+
+
+#: A pose counts as wrong (one that would mislead AMCL or an EKF) beyond these errors.
+WRONG_POSE = (0.5, 15.0)  # metres, degrees
+
+
+def _wrong(poses: list[tuple[RobotPose, np.ndarray]], frames: RobotFrames) -> int:
+    """How many of the (pose, ground truth) pairs are wrong (:data:`WRONG_POSE`)."""
+    if not poses:
+        return 0
+    t, r = pose_errors(np.stack([p.camera_in_map for p, _ in poses]),
+                       np.stack([frames.camera_in_map(g) for _, g in poses]))
+    return int(np.sum((t > WRONG_POSE[0]) | (r > WRONG_POSE[1])))
+
+
+def gate_summary(results: list[FrameResult], frames: RobotFrames) -> str:
+    """What the gate stopped: wrong and good poses among those it refused and passed."""
+    refused = [(r.gated, r.gt) for r in results if r.gated is not None and r.gt is not None]
+    passed = [(r.decision.pose, r.gt) for r in results
+              if r.decision.pose is not None and r.gt is not None]
+    bad_refused, bad_passed = _wrong(refused, frames), _wrong(passed, frames)
+    return (f"refused {len(refused)} poses: {bad_refused} wrong (> {WRONG_POSE[0]:g} m or > "
+            f"{WRONG_POSE[1]:g} deg), {len(refused) - bad_refused} good; passed "
+            f"{len(passed)}: {bad_passed} wrong")
 
 
 def summarise(results: list[FrameResult], frames: RobotFrames) -> Summary:
@@ -146,5 +186,7 @@ def summarise(results: list[FrameResult], frames: RobotFrames) -> Summary:
                                   np.stack([p.covariance[:3, :3] for p, _ in posed]))
     rot_cov = covariance_coverage(np.array([d[1] for d in errors]),
                                   np.stack([p.covariance[3:, 3:] for p, _ in posed]))
+    gate = gate_summary(results, frames) if any(r.gated is not None for r in results) or \
+        any(r.reason == "inconsistent" for r in results) else ""
     return Summary(len(with_gt), len(posed), float(np.median(t_err)),
-                   float(np.median(r_err)), within, pos_cov, rot_cov)
+                   float(np.median(r_err)), within, pos_cov, rot_cov, gate)

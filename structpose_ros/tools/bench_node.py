@@ -14,7 +14,10 @@ pose consumer. Two phases, with the same checkpoint and images:
    and the node's resident memory at the start and the end.
 
 Images are ``--width`` x ``--height`` (default 640x480, the camera's size; the node resizes
-to the checkpoint's input), taken from ``--bag`` when given, else textured noise.
+to the checkpoint's input), taken from ``--bag`` when given, else textured noise. With
+``--depth`` the camera also publishes a registered 32FC1 depth image (same stamp, sent just
+before the colour image) and the node runs with ``depth:=true``; the model alone then gets
+the same depth.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from structpose_ros.testing.processes import NodeProcess, ros_args, ros_environm
 
 NS = "/bench"
 IMAGE, INFO = f"{NS}/camera/image", f"{NS}/camera/camera_info"
+DEPTH = f"{NS}/camera/depth"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--qos", default="sensor_data", choices=("sensor_data", "reliable"),
                         help="the node's input QoS (default sensor_data, as for a camera)")
+    parser.add_argument("--depth", action="store_true",
+                        help="also publish registered depth and run the node with depth:=true")
     parser.add_argument("--json", type=Path, default=None, help="also write results here")
 
 
@@ -94,7 +100,8 @@ def _summary(values: list[float]) -> dict[str, float]:
 class _Camera:
     """Publishes the prepared frames through the client, one new stamp each (1 ms apart)."""
 
-    def __init__(self, client: Any, images: list[np.ndarray], K: np.ndarray) -> None:
+    def __init__(self, client: Any, images: list[np.ndarray], K: np.ndarray,
+                 depth: np.ndarray | None = None) -> None:
         from sensor_msgs.msg import CameraInfo, Image
 
         from structpose_ros.msgs.builders import camera_info
@@ -105,6 +112,9 @@ class _Camera:
         self.info = camera_info(K, w, h, 0, "camera_optical_frame", msg_factory=CameraInfo)
         self.msgs = [numpy_to_image(img, "rgb8", Image, stamp=0,
                                     frame_id="camera_optical_frame") for img in images]
+        self.depth = None if depth is None else numpy_to_image(
+            depth, "32FC1", Image, stamp=0, frame_id="camera_optical_frame")
+        self.depth_pub = None if depth is None else client.publisher(Image, DEPTH)
         self.stamp_ns = 1_000_000_000
 
     def send(self, i: int) -> tuple[int, float]:
@@ -116,18 +126,21 @@ class _Camera:
         fill_stamp(self.info.header.stamp, self.stamp_ns)
         fill_stamp(msg.header.stamp, self.stamp_ns)
         self.client.info_pub.publish(self.info)
+        if self.depth is not None and self.depth_pub is not None:
+            fill_stamp(self.depth.header.stamp, self.stamp_ns)
+            self.depth_pub.publish(self.depth)
         sent = time.monotonic()
         self.client.image_pub.publish(msg)
         return self.stamp_ns, sent
 
 
-def _predict_alone(relocalizer: Predictor, images: list[np.ndarray], K: np.ndarray, count: int
-                   ) -> list[float]:
+def _predict_alone(relocalizer: Predictor, images: list[np.ndarray], K: np.ndarray, count: int,
+                   depth: np.ndarray | None = None) -> list[float]:
     """Milliseconds of ``count`` predict calls in this process (after 3 warm-up calls)."""
     times = []
     for i in range(count + 3):
         t0 = time.perf_counter()
-        relocalizer.predict(images[i % len(images)], K)
+        relocalizer.predict(images[i % len(images)], K, depth=depth)
         times.append((time.perf_counter() - t0) * 1e3)
     return times[3:]
 
@@ -243,26 +256,31 @@ def run(args: argparse.Namespace) -> int:
     h, w = images[0].shape[:2]
     log = Path(tempfile.mkdtemp(prefix="structpose_bench_")) / "node.log"
     params = {"model_path": str(args.checkpoint.resolve()), "device": args.device,
-              "min_quality": 0.0, "qos": args.qos}
+              "min_quality": 0.0, "qos": args.qos, "depth": bool(args.depth)}
+    depth = None
+    if args.depth:
+        depth = np.random.default_rng(1).uniform(1.5, 3.0, (h, w)).astype(np.float32)
+        depth[::7, ::5] = np.nan  # holes
     print(f"bench node: {w}x{h} images -> {relocalizer.input_size[0]}x"
-          f"{relocalizer.input_size[1]} model on {args.device}; node log {log}", flush=True)
+          f"{relocalizer.input_size[1]} model on {args.device}"
+          f"{', with depth' if args.depth else ''}; node log {log}", flush=True)
     proc = NodeProcess.python_module(
-        "structpose_ros.node.main", ros_args(params, {"image": IMAGE, "camera_info": INFO}, NS),
-        log, env)
+        "structpose_ros.node.main",
+        ros_args(params, {"image": IMAGE, "camera_info": INFO, "depth": DEPTH}, NS), log, env)
     rclpy.init()
     client = None
     try:
         proc.wait_ready(READY_TEXT, 120)
         # the model alone, in this process, while the node idles (and before this process
         # spins an executor of its own)
-        predict_ms = _predict_alone(relocalizer, images, K, args.sequential)
+        predict_ms = _predict_alone(relocalizer, images, K, args.sequential, depth)
         client = RelocalizeClient(f"{NS}/relocalize", IMAGE, INFO, queue_depth=1000)
         client.wait_connected(30)
-        camera = _Camera(client, images, K)
+        camera = _Camera(client, images, K, depth)
         rss_start = proc.rss_bytes()
         result: dict[str, Any] = {"image_size": [w, h],
                                   "model_input": list(relocalizer.input_size),
-                                  "device": args.device}
+                                  "device": args.device, "depth": bool(args.depth)}
         result["sequential"] = _sequential_phase(args, client, camera, predict_ms)
         _print_sequential(args.sequential, result["sequential"])
         if args.duration > 0:

@@ -96,6 +96,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="RGB-D: the bag's depth topic (registered to the colour camera, "
                              "paired by stamp) replaces the predicted depth where valid; frames "
                              "without depth are posed from RGB alone")
+    parser.add_argument("--gate", choices=("off", "consecutive", "odom"), default="off",
+                        help="the node's consistency gate (parameters gate_*); odom takes the "
+                             "bag's ground truth as ideal odometry; the summary says how many "
+                             "wrong and good poses it stopped")
+    parser.add_argument("--gate-consecutive", type=int, default=3)
+    parser.add_argument("--gate-position-m", type=float, default=0.5)
+    parser.add_argument("--gate-rotation-deg", type=float, default=15.0)
     parser.add_argument("--no-debug", action="store_true", help="do not write debug images")
     add_bag_arguments(parser)
 
@@ -106,7 +113,10 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
                               "min_quality": args.min_quality, "map_frame": args.map_frame,
                               "position_covariance_scale": args.position_covariance_scale,
                               "rotation_covariance_scale": args.rotation_covariance_scale,
-                              "rectify": args.rectify, "solver": args.solver}
+                              "rectify": args.rectify, "solver": args.solver,
+                              "gate": args.gate, "gate_consecutive": args.gate_consecutive,
+                              "gate_position_m": args.gate_position_m,
+                              "gate_rotation_deg": args.gate_rotation_deg}
     if args.scene_to_map:
         values["scene_to_map"] = args.scene_to_map
     if args.camera_to_base:
@@ -149,7 +159,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         for result in tqdm(run_frames(relocalizer, args.bag, frames, scale, config.min_quality,
                                       bag_config_from_args(args), config.rectify, report,
-                                      measured_depth=args.measured_depth),
+                                      measured_depth=args.measured_depth,
+                                      gate=config.gate_config()
+                                      if config.gate != "off" else None),
                            desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
             write_result(writer, result, config, frames, debug)
             result.prediction = None  # keep memory flat: the summary needs poses only
