@@ -47,3 +47,17 @@ def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int =
 def tiny_checkpoint(tmp_path: Path) -> Path:
     """An untrained 160x120 checkpoint file."""
     return make_checkpoint(tmp_path / "tiny.pt")
+
+
+# A tiny checkpoint and its Relocalizer for the node tests (one per module; modules that need
+# another checkpoint define their own ``checkpoint`` fixture).
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def relocalizer(checkpoint):
+    from structpose_ros.model.relocalizer import Relocalizer
+
+    return Relocalizer(checkpoint, device="cpu")

@@ -77,3 +77,23 @@ def test_reflect_padding_changes_only_the_border_and_survives_a_checkpoint(tmp_p
     assert load_checkpoint(path).build_network().config.padding_mode == "reflect"
     with pytest.raises(ValueError, match="padding_mode"):
         ModelConfig(padding_mode="circular")
+
+
+def test_the_trunk_is_torchvision_resnet34_parameter_for_parameter_and_seed_for_seed():
+    torchvision = pytest.importorskip("torchvision")
+    from structpose_ros.model.resnet import ResNet34Trunk
+
+    torch.manual_seed(3)
+    theirs = torchvision.models.resnet34(weights=None)
+    after_theirs = torch.rand(4)
+    torch.manual_seed(3)
+    ours = ResNet34Trunk()
+    after_ours = torch.rand(4)
+    a, b = theirs.state_dict(), ours.state_dict()
+    assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.equal(after_theirs, after_ours)  # the layers after the trunk start alike
+    x = torch.rand(1, 3, 64, 48)
+    theirs.eval(), ours.eval()
+    for name in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"):
+        x_theirs, x = getattr(theirs, name)(x), getattr(ours, name)(x)
+        assert torch.equal(x_theirs, x), name

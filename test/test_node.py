@@ -14,7 +14,6 @@ from structpose_ros.core.covariance import resolve_covariance_scale
 from structpose_ros.core.geometry import quaternion_to_rotation
 from structpose_ros.core.publish import decide
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
-from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.msgs.images import encode_compressed
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.node.relocalize import READY_TEXT, REJECT_REASONS
@@ -53,18 +52,6 @@ def textured_image(width, height, seed):
     small = rng.integers(0, 256, (height // 8 + 1, width // 8 + 1, 3), dtype=np.uint8)
     return np.ascontiguousarray(cv2.resize(small, (width, height),
                                            interpolation=cv2.INTER_CUBIC))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    from conftest import make_checkpoint
-
-    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
-
-
-@pytest.fixture(scope="module")
-def relocalizer(checkpoint):
-    return Relocalizer(checkpoint, device="cpu")
 
 
 @pytest.fixture(scope="module")

@@ -16,24 +16,11 @@ import pytest
 from ros_support import REPO, ros_env, unique_namespace
 from test_node import IMAGE, INFO, assert_pose_matches, make_client, start_node, textured_image
 
-from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.node.relocalize import READY_TEXT
 from structpose_ros.testing.processes import NodeProcess, ros_args
 
 DEPTH = "depth"  # the node's own name, not remapped here
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    from conftest import make_checkpoint
-
-    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
-
-
-@pytest.fixture(scope="module")
-def relocalizer(checkpoint):
-    return Relocalizer(checkpoint, device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -293,6 +280,16 @@ def test_gate_and_automatic_initial_pose(tmp_path, checkpoint, relocalizer):
         assert proc.stop() == 0, proc.output[-3000:]
 
 
+def _params_and_client(checkpoint, ns):
+    """The node parameters of the process tests and a client in namespace ``ns``."""
+    from structpose_ros.testing.ros_client import RelocalizeClient
+
+    params = {"model_path": str(checkpoint), "device": "cpu", "qos": "reliable",
+              "min_quality": 0.0}
+    return params, RelocalizeClient(f"{ns}/relocalize", f"{ns}/{IMAGE}", f"{ns}/{INFO}",
+                                    client_name=f"client_{ns.strip('/')}")
+
+
 def _lifecycle_call(client, ns, transition=None):
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
@@ -310,18 +307,13 @@ def test_lifecycle_transitions_gate_subscribing_and_publishing(tmp_path, checkpo
                                                                relocalizer):
     from lifecycle_msgs.msg import Transition
 
-    from structpose_ros.testing.ros_client import RelocalizeClient
-
     env = ros_env()
     ns = unique_namespace("life")
-    params = {"model_path": str(checkpoint), "device": "cpu", "qos": "reliable",
-              "min_quality": 0.0}
+    params, client = _params_and_client(checkpoint, ns)
     proc = NodeProcess([sys.executable, "-c", "import sys; from structpose_ros.node.main "
                         "import main_lifecycle; sys.exit(main_lifecycle())",
                         *ros_args(params, {"image": IMAGE, "camera_info": INFO}, ns)],
                        tmp_path / "life.log", env, cwd=REPO)
-    client = RelocalizeClient(f"{ns}/relocalize", f"{ns}/{IMAGE}", f"{ns}/{INFO}",
-                              client_name=f"client_{ns.strip('/')}")
     rgb, K = textured_image(160, 120, 1), relocalizer.camera.K
     try:
         proc.wait_ready("unconfigured", 60)
@@ -355,12 +347,7 @@ def test_shutdown_on_sigint_and_sigterm_takes_under_2_s_ten_times(tmp_path, chec
                                                                    relocalizer):
     env = ros_env()
     ns = unique_namespace("stop")
-    params = {"model_path": str(checkpoint), "device": "cpu", "qos": "reliable",
-              "min_quality": 0.0}
-    from structpose_ros.testing.ros_client import RelocalizeClient
-
-    client = RelocalizeClient(f"{ns}/relocalize", f"{ns}/{IMAGE}", f"{ns}/{INFO}",
-                              client_name=f"client_{ns.strip('/')}")
+    params, client = _params_and_client(checkpoint, ns)
     times = []
     try:
         with FrameStream(client, textured_image(160, 120, 1), relocalizer.camera.K,

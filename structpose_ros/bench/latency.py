@@ -1,9 +1,16 @@
-"""``structpose bench latency``: per-stage inference latency, eager vs channels-last.
+"""``structpose bench latency``: per-stage inference latency per path and precision.
 
 Runs a randomly initialised network (latency does not depend on the weights) at each input
 size, times every stage of one forward pass with ``time.perf_counter`` and prints medians in
-milliseconds with the ratio eager / fast. Both paths run in the same process, interleaved per
-size, so the ratio is meaningful on a shared, noisy machine.
+milliseconds: float32 eager, float32 channels-last (the runtime path) and channels-last under
+each other precision's autocast (:mod:`structpose_ros.model.precision`), with ratios to
+float32 channels-last. All run in the same process, interleaved per size, so the ratios mean
+something on a shared, noisy machine. The CPU's model and ISA flags are printed first.
+
+With ``--checkpoint`` (and ``--scene``, a scene folder with a test split) it also runs the
+trained model at its own input size on up to ``--frames`` test frames in each precision and
+prints the pose agreement with float32 (median and max position / rotation difference) and
+the change in median error.
 """
 
 from __future__ import annotations
@@ -32,10 +39,14 @@ class LatencyOptions:
     sizes: tuple[tuple[int, int], ...] = SIZES
     device: str = "cpu"
     threads: int = 0  # torch threads; 0: all cores
+    precisions: tuple[str, ...] = ("float32", "bfloat16")
+    checkpoint: str = ""
+    scene: str = ""
+    frames: int = 50
 
 
 def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repeats: int,
-                 warmup: int) -> dict[str, float]:
+                 warmup: int, precision: str = "float32") -> dict[str, float]:
     import torch
 
     from structpose_ros.model.network import (
@@ -44,10 +55,11 @@ def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repea
         camera_rays,
         proximity_to_depth,
     )
+    from structpose_ros.model.precision import autocast
 
     sync = torch.cuda.synchronize if image.is_cuda else (lambda: None)
     samples: dict[str, list[float]] = {s: [] for s in STAGES}
-    with torch.inference_mode():
+    with torch.inference_mode(), autocast(precision, image.device):
         for i in range(warmup + repeats):
             t = [time.perf_counter()]
             l2, l3, l4 = net.encode(image)
@@ -64,8 +76,9 @@ def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repea
             weights = net.weigh(scene_c, cam)
             sync()
             t.append(time.perf_counter())
-            out = NetworkOutput(scene_c + net.scene_mean.view(1, 3, 1, 1), prox, prox_half,
-                                depth, cam, weights)
+            out = NetworkOutput(*(x.float() for x in (
+                scene_c + net.scene_mean.view(1, 3, 1, 1), prox, prox_half, depth, cam,
+                weights)))
             align(out)
             sync()
             t.append(time.perf_counter())
@@ -76,22 +89,47 @@ def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repea
     return {s: statistics.median(v) * 1e3 for s, v in samples.items()}
 
 
+def cpu_line() -> str:
+    """The CPU's model name and the ISA flags that matter for reduced precision."""
+    import platform
+
+    from structpose_ros.model.precision import BF16_FLAGS, ISA_FLAGS, cpu_flags
+
+    flags = cpu_flags()
+    name = platform.processor() or "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    have = [f for f in ISA_FLAGS if f in flags]
+    units = "yes" if any(f in flags for f in BF16_FLAGS) else "no"
+    return f"CPU: {name}; flags: {' '.join(have) or 'none of ' + ' '.join(ISA_FLAGS)}; " \
+           f"bf16 units: {units}"
+
+
 def run(args: LatencyOptions) -> int:
-    """Print the latency table."""
+    """Print the latency table (and the pose agreement with ``checkpoint``)."""
     import torch
 
     from structpose_ros.model.config import ModelConfig
     from structpose_ros.model.network import StructPoseNet
+    from structpose_ros.model.precision import resolve_precision
     from structpose_ros.model.relocalizer import select_device
 
     if args.threads:
         torch.set_num_threads(args.threads)
     device = select_device(args.device, log=print)
+    precisions = [resolve_precision(p, device)[0] for p in args.precisions]
+    others = [p for p in dict.fromkeys(precisions) if p != "float32"]
     torch.manual_seed(0)
+    print(cpu_line())
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, {args.repeats} runs, "
-          "median ms per stage")
-    header = f"{'size':>9} {'path':<13}" + "".join(f"{s:>10}" for s in STAGES)
+          "median ms per stage; ratio = float32 channels-last / this row")
+    header = f"{'size':>9} {'path':<22}" + "".join(f"{s:>10}" for s in STAGES)
     print(header)
     print("-" * len(header))
     for w, h in args.sizes:
@@ -101,10 +139,56 @@ def run(args: LatencyOptions) -> int:
         K = torch.tensor([[[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]], device=device)
         eager = _time_stages(net, image, K, args.repeats, args.warmup)
         net_cl = net.to(memory_format=torch.channels_last)
-        fast = _time_stages(net_cl, image.contiguous(memory_format=torch.channels_last), K,
-                            args.repeats, args.warmup)
-        for name, row in (("eager", eager), ("channels_last", fast)):
-            print(f"{f'{w}x{h}':>9} {name:<13}" + "".join(f"{row[s]:>10.1f}" for s in STAGES))
-        print(f"{'':>9} {'ratio e/cl':<13}" + "".join(f"{eager[s] / fast[s]:>10.2f}"
-                                                    for s in STAGES))
+        image_cl = image.contiguous(memory_format=torch.channels_last)
+        rows = {"float32 eager": eager,
+                "float32 channels_last": _time_stages(net_cl, image_cl, K, args.repeats,
+                                                      args.warmup)}
+        for p in others:
+            rows[f"{p} channels_last"] = _time_stages(net_cl, image_cl, K, args.repeats,
+                                                      args.warmup, p)
+        base = rows["float32 channels_last"]
+        for name, row in rows.items():
+            print(f"{f'{w}x{h}':>9} {name:<22}" + "".join(f"{row[s]:>10.1f}" for s in STAGES))
+            if name != "float32 channels_last":
+                print(f"{'':>9} {'  ratio':<22}" + "".join(f"{base[s] / row[s]:>10.2f}"
+                                                        for s in STAGES))
+    if args.checkpoint:
+        print(agreement_table(args, others))
     return 0
+
+
+def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
+    """Poses of each precision against float32 on the scene's test frames, as text."""
+    import numpy as np
+
+    from structpose_ros.core.geometry import pose_errors
+    from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    source = FrameSource(args.scene, SourceConfig(split="test", max_frames=args.frames))
+    frames = [source.get(i) for i in range(len(source))]
+    results: dict[str, tuple[list[np.ndarray], float]] = {}
+    for p in ["float32", *precisions]:
+        reloc = Relocalizer(args.checkpoint, args.device, log=lambda _m: None, precision=p)
+        t0 = time.perf_counter()
+        poses = [reloc.predict(f.rgb, f.K).pose_cam_to_world for f in frames]
+        results[p] = (poses, (time.perf_counter() - t0) / len(frames) * 1e3)
+    gt = np.stack([np.asarray(f.pose_cam_to_world) for f in frames])
+    ref = np.stack(results["float32"][0])
+    ref_err = pose_errors(ref, gt)
+    lines = [f"{args.checkpoint} on {len(frames)} test frames of {args.scene}:",
+             f"  float32: {results['float32'][1]:.1f} ms per predict, median error "
+             f"{np.median(ref_err[0]):.4f} m / {np.median(ref_err[1]):.3f} deg"]
+    for p in precisions:
+        stacked = np.stack(results[p][0])
+        dt, dr = pose_errors(stacked, ref)
+        err = pose_errors(stacked, gt)
+        lines.append(
+            f"  {p}: {results[p][1]:.1f} ms per predict "
+            f"({results['float32'][1] / results[p][1]:.2f}x); "
+            f"difference from float32 median {np.median(dt) * 1e3:.1f} mm / "
+            f"{np.median(dr):.3f} deg, max {dt.max() * 1e3:.1f} mm / {dr.max():.3f} deg; "
+            f"median error {np.median(err[0]):.4f} m / {np.median(err[1]):.3f} deg "
+            f"({(np.median(err[0]) / np.median(ref_err[0]) - 1) * 100:+.1f} % / "
+            f"{(np.median(err[1]) / np.median(ref_err[1]) - 1) * 100:+.1f} %)")
+    return "\n".join(lines)

@@ -82,6 +82,14 @@ class ModelConfig:
 
 
 SOLVERS = ("kabsch", "robust")
+#: The network's arithmetic (:mod:`structpose_ros.model.precision`) -> what it runs.
+PRECISIONS = {
+    "float32": "float32 everywhere (the reference)",
+    "bfloat16": "bfloat16 autocast of the network (CPUs with amx_bf16/avx512_bf16, GPUs)",
+    "float16": "float16 autocast of the network (CUDA only)",
+    "auto": "bfloat16 where the CPU has bf16 units or the GPU supports it, float16 on other "
+            "GPUs, else float32",
+}
 
 
 class SolverError(ValueError):

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from torchvision.models import resnet34
 
 from structpose_ros.model.config import ModelConfig
+from structpose_ros.model.resnet import ResNet34Trunk
 from structpose_ros.model.solver import KABSCH, Solution, SolverConfig, solve
 
 #: ImageNet normalisation that torchvision's ResNet expects (RGB, images in [0, 1]).
@@ -123,7 +123,7 @@ class StructPoseNet(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or ModelConfig()
-        trunk = resnet34(weights=None)
+        trunk = ResNet34Trunk()
         self.stem = nn.Sequential(trunk.conv1, trunk.bn1, trunk.relu, trunk.maxpool)
         self.layer1, self.layer2 = trunk.layer1, trunk.layer2
         self.layer3, self.layer4 = trunk.layer3, trunk.layer4

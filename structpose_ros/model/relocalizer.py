@@ -21,6 +21,7 @@ from structpose_ros.core.grid import block_median_depth
 from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from structpose_ros.model.config import KABSCH, SOLVERS, SolverConfig, SolverError
 from structpose_ros.model.network import STRIDE, NetworkOutput, StructPoseNet, align
+from structpose_ros.model.precision import autocast, resolve_precision
 
 _LOG = logging.getLogger("structpose_ros")
 
@@ -110,15 +111,21 @@ class Relocalizer:
         solver: the pose solver, or its name (``kabsch``, ``robust``: with the checkpoint's
             settings where it stores robust ones, else the defaults); None or "" = the
             checkpoint's solver (``kabsch`` for checkpoints that store none).
+        precision: the network's arithmetic, ``float32``, ``bfloat16``, ``float16`` (CUDA) or
+            ``auto`` (:mod:`structpose_ros.model.precision`); the solver stays float64.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "auto",
                  channels_last: bool = True, log: Callable[[str], None] | None = None,
-                 solver: SolverConfig | str | None = None) -> None:
+                 solver: SolverConfig | str | None = None, precision: str = "float32"
+                 ) -> None:
         self.checkpoint = (checkpoint if isinstance(checkpoint, Checkpoint)
                            else load_checkpoint(checkpoint))
         self.solver = resolve_solver(solver, self.checkpoint)
         self.device = select_device(device, log)
+        self.precision, why = resolve_precision(precision, self.device)
+        if precision != "float32":
+            (log or _LOG.info)(f"structpose_ros: network precision {self.precision} ({why})")
         self.channels_last = channels_last
         self.net: StructPoseNet = self.checkpoint.build_network().to(self.device)
         if channels_last:
@@ -157,7 +164,12 @@ class Relocalizer:
         if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         K_t = torch.from_numpy(K_input).float()[None].to(self.device)
-        out = self.net.network(image, K_t)
+        with autocast(self.precision, self.device):
+            out = self.net.network(image, K_t)
+        if self.precision != "float32":
+            out = NetworkOutput(*(t.float() for t in (
+                out.scene_coords, out.proximity, out.proximity_half, out.depth, out.cam_coords,
+                out.weights)))
         if cells is not None:
             measured = torch.from_numpy(cells)[None, None].to(self.device)
             out = self.net.with_measured_depth(out, measured, K_t)

@@ -16,7 +16,7 @@ import numpy as np
 from structpose_ros.core.gate import GATE_MODES, GateConfig
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
-from structpose_ros.model.config import SOLVERS
+from structpose_ros.model.config import PRECISIONS, SOLVERS
 
 #: QoS choices of the input subscriptions: name -> what it means.
 QOS_CHOICES = {
@@ -57,6 +57,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_path", "", "Checkpoint file written by 'structpose train' (required).",
               read_only=True),
     ParamSpec("device", "auto", f"Where the model runs: {DEVICE_HELP}.", read_only=True),
+    ParamSpec("precision", "float32", "The network's arithmetic: "
+              + "; ".join(f"{k} = {v}" for k, v in PRECISIONS.items())
+              + ". The pose solver always runs in float64; the choice is logged and on "
+              "/diagnostics.", read_only=True),
     ParamSpec("map_frame", "map", "frame_id of ~/pose and ~/pose_with_covariance: the "
               "robot's z-up map frame."),
     ParamSpec("scene_to_map", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
@@ -161,6 +165,7 @@ class NodeConfig:
 
     model_path: str = ""
     device: str = "auto"
+    precision: str = "float32"
     map_frame: str = "map"
     scene_to_map: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     camera_to_base: tuple[float, ...] = ()
@@ -339,6 +344,7 @@ def _choice(choices: Any) -> Any:
 _CHECKS = {
     "model_path": _string,
     "device": _device,
+    "precision": _choice(PRECISIONS),
     "map_frame": _frame,
     "scene_to_map": lambda n, v: _transform(n, v, allow_empty=False),
     "camera_to_base": lambda n, v: _transform(n, v, allow_empty=True),

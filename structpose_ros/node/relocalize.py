@@ -194,7 +194,8 @@ class _Relocalize:
         self.frames = self.config.frames()
         self.get_logger().info(f"config: {self.config}")
         self.relocalizer = Relocalizer(self.config.model_path, self.config.device,
-                                       log=self.get_logger().info, solver=self.config.solver)
+                                       log=self.get_logger().info, solver=self.config.solver,
+                                       precision=self.config.precision)
         self.get_logger().info(f"pose solver: {self.relocalizer.solver.describe()}")
         self.camera = self.relocalizer.camera
         self.cov_scale, self.cov_source = resolve_covariance_scale(
@@ -267,8 +268,9 @@ class _Relocalize:
         w, h = self.relocalizer.input_size
         self.get_logger().info(
             f"{READY_TEXT}: model {config.model_path} ({w}x{h} input) on "
-            f"{self.relocalizer.device}; images from {self.image_sub.topic_name}, camera info "
-            f"from {self.info_sub.topic_name} ({config.qos})"
+            f"{self.relocalizer.device} in {self.relocalizer.precision}; images from "
+            f"{self.image_sub.topic_name}, camera info from {self.info_sub.topic_name} "
+            f"({config.qos})"
             + (f", depth from {self._subs[2].topic_name}" if config.depth else "")
             + f"; poses on {self.pose_pub.topic_name} in frame {config.map_frame!r}; "
             f"initial poses on {self.initial_pose_pub.topic_name} via "
@@ -648,6 +650,7 @@ class _Relocalize:
         values.update({
             "debug_frames_published": str(self._debug_published),
             "device": str(self.relocalizer.device),
+            "precision": self.relocalizer.precision,
             "model_path": self.config.model_path,
             "covariance_scale": self.cov_source,
             "camera_contract": self._mismatch or "ok",
@@ -770,7 +773,7 @@ def run(args: list[str] | None = None, lifecycle: bool = False) -> int:
         if rclpy.ok():
             raise
         # a signal shut the context down while a callback was publishing: a clean stop
-    except (ConfigError, CheckpointError, ValueError) as err:
+    except (ConfigError, CheckpointError, ValueError) as err:  # incl. PrecisionError
         log.fatal(f"cannot start: {err}")
         code = 1
     finally:

@@ -27,6 +27,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch threads (default: all cores)")
+    parser.add_argument("--precisions", default="float32,bfloat16",
+                        help="comma-separated precisions to time (float32, bfloat16, float16 "
+                             "on CUDA, auto; default: %(default)s)")
+    parser.add_argument("--checkpoint", default="",
+                        help="also compare the poses of each precision with float32 for this "
+                             "trained checkpoint, at its own input size")
+    parser.add_argument("--scene", default="", help="scene folder of --checkpoint's test frames")
+    parser.add_argument("--frames", type=int, default=50, help="test frames for --checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,5 +46,15 @@ def run(args: argparse.Namespace) -> int:
     except argparse.ArgumentTypeError as err:
         print(f"structpose bench latency: {err}")
         return 2
-    return latency.run(LatencyOptions(args.repeats, args.warmup, sizes, args.device,
-                                      args.threads))
+    if args.checkpoint and not args.scene:
+        print("structpose bench latency: --checkpoint needs --scene (its test frames)")
+        return 2
+    from structpose_ros.model.precision import PrecisionError
+
+    try:
+        return latency.run(LatencyOptions(args.repeats, args.warmup, sizes, args.device,
+                                          args.threads, tuple(args.precisions.split(",")),
+                                          args.checkpoint, args.scene, args.frames))
+    except PrecisionError as err:
+        print(f"structpose bench latency: {err}")
+        return 2

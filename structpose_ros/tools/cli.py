@@ -41,6 +41,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
                  "pose / depth accuracy and failure awareness of a checkpoint"),
     "bench accuracy": ("structpose_ros.tools.bench_accuracy",
                        "structpose vs PoseNet, PnP-RANSAC, ablations on a synthetic scene"),
+    "bench gpu": ("structpose_ros.tools.bench_gpu",
+                  "inference and training speed per precision on one GPU (torch, numpy, "
+                  "OpenCV only)"),
 }
 
 

@@ -16,8 +16,6 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from structpose_ros.model.config import PADDING_MODES, SolverConfig
 
 SCHEDULES = ("constant", "step", "cosine")
@@ -278,6 +276,8 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     Returns the raw mapping (``profile`` included); types and names are checked by
     :func:`from_dict`.
     """
+    import yaml  # here, not at the top: the GPU benchmark runs where PyYAML is not installed
+
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -320,6 +320,8 @@ def build_config(profile_name: str = "paper", yaml_path: str | Path | None = Non
 
 def profiles_yaml() -> str:
     """The text of ``config/train_profiles.yaml``: every profile with all its values."""
+    import yaml
+
     header = ("# Training profiles of `structpose train --profile NAME`, generated from\n"
               "# structpose_ros/training/config.py (PROFILES), the source of truth:\n"
               "#   structpose train --write-profiles config/train_profiles.yaml\n"

@@ -1,0 +1,74 @@
+"""The arithmetic the network runs in: float32, bfloat16 or float16 autocast.
+
+The solvers always run in float64 (:mod:`structpose_ros.model.solver`); only the network's
+convolutions change. ``auto`` follows one rule: bfloat16 on a CPU whose flags (Linux
+``/proc/cpuinfo``) include ``amx_bf16`` or ``avx512_bf16`` and on a CUDA device that supports
+it, float16 on other CUDA devices, else float32 (a CPU without bf16 units emulates it, slower
+than float32). ``structpose bench latency`` measures each.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from structpose_ros.model.config import PRECISIONS
+
+#: CPU flags that mean bf16 arithmetic in hardware.
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+#: CPU flags worth printing beside a latency table.
+ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16",
+             "amx_int8", "amx_tile")
+
+
+class PrecisionError(ValueError):
+    """A precision the device cannot run; the message names it."""
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags (empty where /proc/cpuinfo is not there)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def resolve_precision(name: str, device: torch.device,
+                      flags: set[str] | None = None) -> tuple[str, str]:
+    """(precision to run, why) for ``name`` on ``device``; PrecisionError when impossible."""
+    if name not in PRECISIONS:
+        raise PrecisionError(f"precision must be one of {list(PRECISIONS)}, got {name!r}")
+    cuda = device.type == "cuda"
+    if name == "float16" and not cuda:
+        raise PrecisionError("precision float16 runs on CUDA only (use bfloat16 or float32 on "
+                             "a CPU)")
+    if name != "auto":
+        return name, "requested"
+    if cuda:
+        if torch.cuda.is_bf16_supported():
+            return "bfloat16", "auto: the GPU supports bfloat16"
+        return "float16", "auto: a GPU without bfloat16"
+    flags = cpu_flags() if flags is None else flags
+    found = [f for f in BF16_FLAGS if f in flags]
+    if found:
+        return "bfloat16", f"auto: the CPU has {', '.join(found)}"
+    return "float32", f"auto: the CPU has none of {', '.join(BF16_FLAGS)}"
+
+
+def autocast(precision: str, device: torch.device) -> Any:
+    """The context the network runs in for ``precision`` (a no-op for float32)."""
+    if precision == "float32":
+        return contextlib.nullcontext()
+    dtype = torch.bfloat16 if precision == "bfloat16" else torch.float16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+__all__ = ["BF16_FLAGS", "ISA_FLAGS", "PRECISIONS", "PrecisionError", "autocast", "cpu_flags",
+           "resolve_precision"]
