@@ -119,14 +119,15 @@
     # (odom subscribes to odom, nav_msgs/Odometry). Refusals count as rejected_inconsistent.
     # (read-only)
     gate: 'off'
-    # Gate: largest position disagreement (metres).
+    # Gate: largest position disagreement (metres). (read-only)
     gate_position_m: 0.5
-    # Gate: largest rotation disagreement (degrees).
+    # Gate: largest rotation disagreement (degrees). (read-only)
     gate_rotation_deg: 15.0
     # Gate: poses that must agree with each other (the consecutive mode, and the odom mode
-    # without an anchor or to replace one).
+    # without an anchor or to replace one). (read-only)
     gate_consecutive: 3
     # Gate, odom mode: position allowance per metre travelled since the anchor (odometry drift).
+    # (read-only)
     gate_drift: 0.1
     # Gate, odom mode: largest stamp difference (seconds) between an image and the odometry
     # message used for it.

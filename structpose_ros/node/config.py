@@ -147,12 +147,15 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               + "; ".join(f"{k} = {v}" for k, v in GATE_MODES.items())
               + " (odom subscribes to odom, nav_msgs/Odometry). Refusals count as "
               "rejected_inconsistent.", read_only=True),
-    ParamSpec("gate_position_m", 0.5, "Gate: largest position disagreement (metres)."),
-    ParamSpec("gate_rotation_deg", 15.0, "Gate: largest rotation disagreement (degrees)."),
+    ParamSpec("gate_position_m", 0.5, "Gate: largest position disagreement (metres).",
+              read_only=True),
+    ParamSpec("gate_rotation_deg", 15.0, "Gate: largest rotation disagreement (degrees).",
+              read_only=True),
     ParamSpec("gate_consecutive", 3, "Gate: poses that must agree with each other (the "
-              "consecutive mode, and the odom mode without an anchor or to replace one)."),
+              "consecutive mode, and the odom mode without an anchor or to replace one).",
+              read_only=True),
     ParamSpec("gate_drift", 0.1, "Gate, odom mode: position allowance per metre travelled "
-              "since the anchor (odometry drift)."),
+              "since the anchor (odometry drift).", read_only=True),
     ParamSpec("odom_tolerance_s", 0.1, "Gate, odom mode: largest stamp difference (seconds) "
               "between an image and the odometry message used for it."),
 )
