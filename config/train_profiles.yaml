@@ -93,19 +93,19 @@ demo:
   seed: 0
   batch_size: 8
   workers: 0
-  stage1_epochs: 30
+  stage1_epochs: 12
   stage1_lr: 0.0003
   stage1_schedule: cosine
   stage1_lr_step_epochs: 20
   stage1_lr_gamma: 0.1
   alpha_half_depth: 0.5
   mask_loss: false
-  stage1_time_budget_s: 600.0
-  stage2_epochs: 10
+  stage1_time_budget_s: 0.0
+  stage2_epochs: 4
   stage2_lr_weights: 0.001
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
-  stage2_time_budget_s: 180.0
+  stage2_time_budget_s: 0.0
   solver: kabsch
   solver_iterations: 3
   solver_scale_m: 0.05

@@ -2,7 +2,7 @@
 
 1. ``structpose make-scene``: a synthetic room, 2 training and 2 test sequences.
 2. ``structpose convert``: one MCAP bag per sequence (rosbag2 layout).
-3. ``structpose train --profile demo`` on the training sequences (10 + 3 minute budgets).
+3. ``structpose train --profile demo`` on the training sequences (12 + 4 epochs).
 4. ``structpose calibrate --write`` of the covariance scale on the first test sequence
    (held out from training; the frames played below are not used for it).
 5. The ``relocalize`` node in a process of its own, a recorder node here, and
@@ -15,8 +15,9 @@
    / frames played), ``structpose evaluate`` for plots, and where everything is.
 
 Each step prints its progress; the commands are printed so that any step can be rerun by
-hand. About 17 minutes on 2 CPU cores, 13 of them training (the ``demo`` profile's recipe
-with the budgets of ``--stage1-budget-s`` / ``--stage2-budget-s``). Exit status 0 when the
+hand. About 16 minutes on 2 CPU cores, 13 of them training (the ``demo`` profile's recipe:
+12 + 4 epochs, the same model on any host; ``--stage1-budget-s`` / ``--stage2-budget-s`` cap
+the stages in wall-clock seconds instead). Exit status 0 when the
 node posed frames and its poses equal the offline ones, 1 otherwise.
 """
 
@@ -51,8 +52,8 @@ RECORD_TOPICS: dict[str, str | None] = {
     tp.DIAGNOSTICS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
 }
 IMAGE_TOPIC, INFO_TOPIC = tp.IMAGE_TOPIC, tp.CAMERA_INFO_TOPIC
-#: Training budget overrides (s); 0 keeps the profile's own (demo: 10 + 3 minutes, with which
-#: the whole demo takes ~17 minutes on 2 cores).
+#: Training wall-clock caps (s); 0: none, the profile's epochs decide (demo: 12 + 4, with
+#: which the whole demo takes ~16 minutes on 2 cores).
 STAGE1_BUDGET_S, STAGE2_BUDGET_S = 0.0, 0.0
 
 
@@ -68,10 +69,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="demo", help="training profile (default demo)")
     parser.add_argument("--stage1-budget-s", type=float, default=STAGE1_BUDGET_S,
                         help=f"training stage 1 wall-clock budget (default {STAGE1_BUDGET_S:g}"
-                             " s; 0: the profile's own)")
+                             " s; 0: none, the profile's epochs)")
     parser.add_argument("--stage2-budget-s", type=float, default=STAGE2_BUDGET_S,
                         help=f"training stage 2 wall-clock budget (default {STAGE2_BUDGET_S:g}"
-                             " s; 0: the profile's own)")
+                             " s; 0: none, the profile's epochs)")
     parser.add_argument("--rate", type=float, default=1.0,
                         help="playback rate into the node (default 1: the camera's 30 Hz; "
                              "frames the model cannot keep up with are dropped, newest wins)")

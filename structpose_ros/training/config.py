@@ -202,8 +202,10 @@ class TrainConfig:
 #: decay, photometric jitter and shifts of up to 24 px; pose stage at 1e-5 outside the
 #: weighting CNN (chosen on validation frames against 1e-6 and 1e-4); 30 + 10 epochs, about
 #: 60 s per epoch of 400 frames on 2 cores (~40 min for such a scene).
-#: ``demo``: the ``cpu`` recipe cut to 10 + 3 minutes of wall clock, whatever the scene size
-#: (3 + 1 minutes left test poses ~0.5 m off, all below the node's default min_quality).
+#: ``demo``: the ``cpu`` recipe cut to 12 + 4 epochs: a budget in steps, so that the demo
+#: gives the same model on any host (12 + 4 epochs of its 400 frames are what 10 + 3 minutes
+#: of wall clock gave on a 2-core AMD EPYC; the minutes gave 13 + 4 on an AMX Xeon and 26 + 7
+#: on another machine, so the demo's result depended on the host).
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
@@ -215,11 +217,10 @@ PROFILES: dict[str, dict[str, Any]] = {
     },
     "demo": {
         "input_width": 160, "input_height": 120, "batch_size": 8,
-        "stage1_epochs": 30, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
-        "stage2_epochs": 10, "stage2_schedule": "cosine", "stage2_lr_other": 1e-5,
+        "stage1_epochs": 12, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
+        "stage2_epochs": 4, "stage2_schedule": "cosine", "stage2_lr_other": 1e-5,
         "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
         "shift_max_px": 24,
-        "stage1_time_budget_s": 600.0, "stage2_time_budget_s": 180.0,
     },
 }
 
