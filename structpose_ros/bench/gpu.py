@@ -80,12 +80,6 @@ def _inputs(batch: int, size: tuple[int, int], device: torch.device
     return torch.rand(batch, 3, h, w, device=device), K.expand(batch, 3, 3).contiguous()
 
 
-def _as_float(out: NetworkOutput) -> NetworkOutput:
-    return NetworkOutput(*(t.float() for t in (out.scene_coords, out.proximity,
-                                               out.proximity_half, out.depth, out.cam_coords,
-                                               out.weights)))
-
-
 def _bf16_skip(device: torch.device) -> str:
     """Why bfloat16 is not timed on ``device`` ("" when it is)."""
     from structpose_ros.model.precision import BF16_FLAGS, cpu_flags
@@ -157,14 +151,14 @@ def inference_rows(opts: GpuBenchOptions, device: torch.device, size: tuple[int,
             net_ms = _timed(forward, device, opts.repeats)
 
             def solved(forward: Callable[[], NetworkOutput] = forward) -> None:
-                align(_as_float(forward()))
+                align(forward().float())
             total_ms = _timed(solved, device, opts.repeats)
 
             def batched(model: StructPoseNet = model, xs: torch.Tensor = xs,
                         precision: str = precision) -> None:
                 with autocast(precision, device):
                     out = model.network(xs, Ks)
-                align(_as_float(out))
+                align(out.float())
             batch_ms = _timed(batched, device, max(opts.repeats // 3, 2))
             fps = opts.batch / (statistics.median(batch_ms) / 1e3)
             (n50, n90), (t50, t90) = _median_p90(net_ms), _median_p90(total_ms)

@@ -76,9 +76,8 @@ def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repea
             weights = net.weigh(scene_c, cam)
             sync()
             t.append(time.perf_counter())
-            out = NetworkOutput(*(x.float() for x in (
-                scene_c + net.scene_mean.view(1, 3, 1, 1), prox, prox_half, depth, cam,
-                weights)))
+            out = NetworkOutput(scene_c + net.scene_mean.view(1, 3, 1, 1), prox, prox_half,
+                                depth, cam, weights).float()
             align(out)
             sync()
             t.append(time.perf_counter())
@@ -91,19 +90,9 @@ def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repea
 
 def cpu_line() -> str:
     """The CPU's model name and the ISA flags that matter for reduced precision."""
-    import platform
+    from structpose_ros.model.precision import BF16_FLAGS, ISA_FLAGS, cpu_flags, cpu_model_name
 
-    from structpose_ros.model.precision import BF16_FLAGS, ISA_FLAGS, cpu_flags
-
-    flags = cpu_flags()
-    name = platform.processor() or "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo", encoding="utf-8"):
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    flags, name = cpu_flags(), cpu_model_name()
     have = [f for f in ISA_FLAGS if f in flags]
     units = "yes" if any(f in flags for f in BF16_FLAGS) else "no"
     return f"CPU: {name}; flags: {' '.join(have) or 'none of ' + ' '.join(ISA_FLAGS)}; " \

@@ -88,6 +88,12 @@ class NetworkOutput:
     t: torch.Tensor | None = None   #: (B, 3) float64 camera-to-scene translation
     ok: torch.Tensor | None = None  #: (B,) bool, False where the alignment was degenerate
 
+    def float(self) -> NetworkOutput:
+        """The maps in float32 (after a reduced-precision forward; the pose is not carried)."""
+        return NetworkOutput(self.scene_coords.float(), self.proximity.float(),
+                             self.proximity_half.float(), self.depth.float(),
+                             self.cam_coords.float(), self.weights.float())
+
 
 def camera_rays(height: int, width: int, K_input: torch.Tensor) -> torch.Tensor:
     """Rays K^-1 [u, v, 1] (B, 3, h, w) at the centres of a 1/8 grid of h x w cells.

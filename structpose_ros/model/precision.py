@@ -28,16 +28,26 @@ class PrecisionError(ValueError):
     """A precision the device cannot run; the message names it."""
 
 
-def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
-    """The CPU's feature flags (empty where /proc/cpuinfo is not there)."""
+def _cpuinfo_field(key: str, cpuinfo: str | Path) -> str | None:
+    """The first ``key : value`` of /proc/cpuinfo, or None (no such file or field)."""
     try:
         text = Path(cpuinfo).read_text()
     except OSError:
-        return set()
+        return None
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return set(line.split(":", 1)[1].split())
-    return set()
+        if line.startswith(key):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags (empty where /proc/cpuinfo is not there)."""
+    return set((_cpuinfo_field("flags", cpuinfo) or "").split())
+
+
+def cpu_model_name(cpuinfo: str | Path = "/proc/cpuinfo") -> str:
+    """The CPU's model name ("unknown CPU" where /proc/cpuinfo does not say)."""
+    return _cpuinfo_field("model name", cpuinfo) or "unknown CPU"
 
 
 def resolve_precision(name: str, device: torch.device,
@@ -71,4 +81,4 @@ def autocast(precision: str, device: torch.device) -> Any:
 
 
 __all__ = ["BF16_FLAGS", "ISA_FLAGS", "PRECISIONS", "PrecisionError", "autocast", "cpu_flags",
-           "resolve_precision"]
+           "cpu_model_name", "resolve_precision"]

@@ -167,9 +167,7 @@ class Relocalizer:
         with autocast(self.precision, self.device):
             out = self.net.network(image, K_t)
         if self.precision != "float32":
-            out = NetworkOutput(*(t.float() for t in (
-                out.scene_coords, out.proximity, out.proximity_half, out.depth, out.cam_coords,
-                out.weights)))
+            out = out.float()
         if cells is not None:
             measured = torch.from_numpy(cells)[None, None].to(self.device)
             out = self.net.with_measured_depth(out, measured, K_t)
