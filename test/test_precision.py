@@ -56,3 +56,75 @@ def test_bench_latency_prints_the_cpu_flags_and_a_row_per_precision():
     assert res.returncode == 0, res.stdout + res.stderr
     assert "bf16 units:" in res.stdout and "flags:" in res.stdout
     assert "float32 channels_last" in res.stdout and "bfloat16 channels_last" in res.stdout
+    if "avx2" in cpu_flags():
+        assert "int8 (one graph)" in res.stdout
+
+
+def test_auto_takes_int8_only_on_avx2_with_a_checked_calibration():
+    assert resolve_precision("auto", CPU, {"avx2"}, int8_checked=True)[0] == "int8"
+    precision, why = resolve_precision("auto", CPU, {"avx2"}, int8_checked=False)
+    assert precision == "float32" and "int8 calibration" in why
+    assert resolve_precision("auto", CPU, {"sse4_2"}, int8_checked=True)[0] == "float32"
+    assert resolve_precision("auto", CPU, {"avx2", "amx_bf16"}, int8_checked=True)[0] \
+        == "bfloat16"
+
+
+def test_int8_is_refused_off_the_cpu_and_without_avx2():
+    with pytest.raises(PrecisionError, match="int8 runs on the CPU only"):
+        resolve_precision("int8", torch.device("cuda"), {"avx2"})
+    with pytest.raises(PrecisionError, match="needs a CPU with avx2"):
+        resolve_precision("int8", CPU, {"sse4_2"})
+
+
+needs_avx2 = pytest.mark.skipif("avx2" not in cpu_flags(), reason="int8 kernels need AVX2")
+
+
+@needs_avx2
+def test_int8_without_a_calibration_names_the_command_that_makes_one(tiny_checkpoint):
+    from structpose_ros.model.quantize import QuantisationError
+    from structpose_ros.model.relocalizer import Relocalizer
+
+    with pytest.raises(QuantisationError, match="structpose quantize"):
+        Relocalizer(tiny_checkpoint, device="cpu", precision="int8")
+
+
+@needs_avx2
+def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_poses(tmp_path):
+    from conftest import make_checkpoint
+    from tiny_scene import write_tiny_scene
+
+    from structpose_ros.model.checkpoint import load_checkpoint
+    from structpose_ros.model.quantize import CHECKPOINT_KEY
+    from structpose_ros.model.relocalizer import Relocalizer
+
+    scene = write_tiny_scene(tmp_path / "scene", train_frames=12, test_frames=1)
+    ckpt = make_checkpoint(tmp_path / "tiny.pt", 64, 48)
+    res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "quantize",
+                          str(ckpt), str(scene), "--frames", "4", "--write"],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "calibrated on 4 training frames" in res.stdout
+    assert "checked on 2 near-path validation frames" in res.stdout
+    stored = load_checkpoint(ckpt).extra[CHECKPOINT_KEY]
+    assert stored["frames"] == 4 and isinstance(stored["check"]["passed"], bool)
+
+    f32 = Relocalizer(ckpt, device="cpu")
+    runs = [Relocalizer(ckpt, device="cpu", precision="int8") for _ in range(2)]
+    rgb = np.random.default_rng(1).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    a, b, c = (r.predict(rgb, f32.camera.K) for r in (f32, *runs))
+    span = float(np.ptp(a.scene_coords)) + 1e-6
+    assert np.abs(b.scene_coords - a.scene_coords).max() < 0.1 * span
+    np.testing.assert_allclose(b.depth_m, a.depth_m, rtol=0.1)
+    np.testing.assert_array_equal(b.pose_cam_to_world, c.pose_cam_to_world)
+
+
+def test_quantize_without_validation_frames_is_a_one_line_error(tmp_path, tiny_checkpoint):
+    from tiny_scene import write_tiny_scene
+
+    scene = write_tiny_scene(tmp_path / "scene", train_frames=4, test_frames=1)
+    res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "quantize",
+                          str(tiny_checkpoint), str(scene)],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines()[-1].startswith("structpose quantize: ")
+    assert "no posed near-path validation frame" in res.stderr and "Traceback" not in res.stderr

@@ -2,10 +2,11 @@
 
 Runs a randomly initialised network (latency does not depend on the weights) at each input
 size, times every stage of one forward pass with ``time.perf_counter`` and prints medians in
-milliseconds: float32 eager, float32 channels-last (the runtime path) and channels-last under
-each other precision's autocast (:mod:`structpose_ros.model.precision`), with ratios to
-float32 channels-last. All run in the same process, interleaved per size, so the ratios mean
-something on a shared, noisy machine. The CPU's model and ISA flags are printed first.
+milliseconds: float32 eager, float32 channels-last (the runtime path), channels-last under
+each other precision's autocast (:mod:`structpose_ros.model.precision`) and int8
+(:mod:`structpose_ros.model.quantize`), with ratios to float32 channels-last. All run in
+the same process, interleaved per size, so the ratios mean something on a shared, noisy
+machine. The CPU's model and ISA flags are printed first.
 
 With ``--checkpoint`` (and ``--scene``, a scene folder with a test split) it also runs the
 trained model at its own input size on up to ``--frames`` test frames in each precision and
@@ -15,6 +16,7 @@ the change in median error.
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -39,7 +41,7 @@ class LatencyOptions:
     sizes: tuple[tuple[int, int], ...] = SIZES
     device: str = "cpu"
     threads: int = 0  # torch threads; 0: all cores
-    precisions: tuple[str, ...] = ("float32", "bfloat16")
+    precisions: tuple[str, ...] = ("float32", "bfloat16", "int8")
     checkpoint: str = ""
     scene: str = ""
     frames: int = 50
@@ -88,6 +90,42 @@ def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repea
     return {s: statistics.median(v) * 1e3 for s, v in samples.items()}
 
 
+def _time_int8(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repeats: int,
+               warmup: int) -> dict[str, float]:
+    """Like :func:`_time_stages` for int8.
+
+    The quantised image part (trunk, decoder, heads) is one graph, timed under ``encoder``;
+    ``decoder`` and ``heads`` are NaN. Calibrated on two random images (latency does not
+    depend on the ranges).
+    """
+    import torch
+
+    from structpose_ros.model.network import align
+    from structpose_ros.model.quantize import QuantisedMaps, calibrate
+
+    maps = QuantisedMaps(net, calibrate(net, [torch.rand_like(image) for _ in range(2)]))
+    samples: dict[str, list[float]] = {s: [] for s in ("encoder", "weighting", "kabsch")}
+    with torch.inference_mode():
+        for i in range(warmup + repeats):
+            t0 = time.perf_counter()
+            scene_c, prox, prox_half = maps(image)
+            t1 = time.perf_counter()
+            out = net.from_maps(scene_c, prox, prox_half, K)
+            t2 = time.perf_counter()
+            align(out)
+            t3 = time.perf_counter()
+            if i >= warmup:
+                for stage, dt in zip(samples, (t1 - t0, t2 - t1, t3 - t2)):
+                    samples[stage].append(dt)
+    row = {s: statistics.median(v) * 1e3 for s, v in samples.items()}
+    row.update(decoder=math.nan, heads=math.nan, total=sum(row.values()))
+    return row
+
+
+def _cell(value: float) -> str:
+    return f"{'-':>10}" if math.isnan(value) else f"{value:>10.1f}"
+
+
 def cpu_line() -> str:
     """The CPU's model name and the ISA flags that matter for reduced precision."""
     from structpose_ros.model.precision import BF16_FLAGS, ISA_FLAGS, cpu_flags, cpu_model_name
@@ -105,16 +143,24 @@ def run(args: LatencyOptions) -> int:
 
     from structpose_ros.model.config import ModelConfig
     from structpose_ros.model.network import StructPoseNet
-    from structpose_ros.model.precision import resolve_precision
+    from structpose_ros.model.precision import PRECISIONS, PrecisionError, resolve_precision
     from structpose_ros.model.relocalizer import select_device
 
     if args.threads:
         torch.set_num_threads(args.threads)
     device = select_device(args.device, log=print)
-    precisions = [resolve_precision(p, device)[0] for p in args.precisions]
+    precisions, skipped = [], []
+    for p in args.precisions:
+        try:
+            precisions.append(resolve_precision(p, device)[0])
+        except PrecisionError as err:
+            if p not in PRECISIONS:
+                raise
+            skipped.append(f"{p} not timed: {err}")
     others = [p for p in dict.fromkeys(precisions) if p != "float32"]
     torch.manual_seed(0)
     print(cpu_line())
+    print("\n".join(skipped) if skipped else "", end="\n" if skipped else "")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, {args.repeats} runs, "
           "median ms per stage; ratio = float32 channels-last / this row")
@@ -133,14 +179,18 @@ def run(args: LatencyOptions) -> int:
                 "float32 channels_last": _time_stages(net_cl, image_cl, K, args.repeats,
                                                       args.warmup)}
         for p in others:
-            rows[f"{p} channels_last"] = _time_stages(net_cl, image_cl, K, args.repeats,
-                                                      args.warmup, p)
+            if p == "int8":
+                rows["int8 (one graph)"] = _time_int8(net, image, K, args.repeats, args.warmup)
+            else:
+                rows[f"{p} channels_last"] = _time_stages(net_cl, image_cl, K, args.repeats,
+                                                          args.warmup, p)
         base = rows["float32 channels_last"]
         for name, row in rows.items():
-            print(f"{f'{w}x{h}':>9} {name:<22}" + "".join(f"{row[s]:>10.1f}" for s in STAGES))
+            print(f"{f'{w}x{h}':>9} {name:<22}" + "".join(_cell(row[s]) for s in STAGES))
             if name != "float32 channels_last":
-                print(f"{'':>9} {'  ratio':<22}" + "".join(f"{base[s] / row[s]:>10.2f}"
-                                                        for s in STAGES))
+                print(f"{'':>9} {'  ratio':<22}" + "".join(
+                    f"{'-':>10}" if math.isnan(row[s]) else f"{base[s] / row[s]:>10.2f}"
+                    for s in STAGES))
     if args.checkpoint:
         print(agreement_table(args, others))
     return 0
@@ -151,14 +201,20 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
     import numpy as np
 
     from structpose_ros.core.geometry import pose_errors
+    from structpose_ros.model.quantize import QuantisationError
     from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.training.sources import FrameSource, SourceConfig
 
     source = FrameSource(args.scene, SourceConfig(split="test", max_frames=args.frames))
     frames = [source.get(i) for i in range(len(source))]
     results: dict[str, tuple[list[np.ndarray], float]] = {}
+    lines_skipped: list[str] = []
     for p in ["float32", *precisions]:
-        reloc = Relocalizer(args.checkpoint, args.device, log=lambda _m: None, precision=p)
+        try:
+            reloc = Relocalizer(args.checkpoint, args.device, log=lambda _m: None, precision=p)
+        except QuantisationError as refusal:
+            lines_skipped.append(f"  {p}: not measured: {refusal}")
+            continue
         t0 = time.perf_counter()
         poses = [reloc.predict(f.rgb, f.K).pose_cam_to_world for f in frames]
         results[p] = (poses, (time.perf_counter() - t0) / len(frames) * 1e3)
@@ -168,7 +224,7 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
     lines = [f"{args.checkpoint} on {len(frames)} test frames of {args.scene}:",
              f"  float32: {results['float32'][1]:.1f} ms per predict, median error "
              f"{np.median(ref_err[0]):.4f} m / {np.median(ref_err[1]):.3f} deg"]
-    for p in precisions:
+    for p in (p for p in precisions if p in results):
         stacked = np.stack(results[p][0])
         dt, dr = pose_errors(stacked, ref)
         err = pose_errors(stacked, gt)
@@ -180,4 +236,4 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
             f"median error {np.median(err[0]):.4f} m / {np.median(err[1]):.3f} deg "
             f"({(np.median(err[0]) / np.median(ref_err[0]) - 1) * 100:+.1f} % / "
             f"{(np.median(err[1]) / np.median(ref_err[1]) - 1) * 100:+.1f} %)")
-    return "\n".join(lines)
+    return "\n".join(lines + lines_skipped)

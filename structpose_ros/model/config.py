@@ -87,8 +87,11 @@ PRECISIONS = {
     "float32": "float32 everywhere (the reference)",
     "bfloat16": "bfloat16 autocast of the network (CPUs with amx_bf16/avx512_bf16, GPUs)",
     "float16": "float16 autocast of the network (CUDA only)",
+    "int8": "int8 image part (post-training quantisation, x86 CPUs with AVX2; the checkpoint "
+            "needs 'structpose quantize' once)",
     "auto": "bfloat16 where the CPU has bf16 units or the GPU supports it, float16 on other "
-            "GPUs, else float32",
+            "GPUs, int8 on an AVX2 CPU whose checkpoint's int8 calibration passed its "
+            "agreement check, else float32",
 }
 
 

@@ -50,7 +50,7 @@ def _head(cin: int, hidden: int, cout: int, kernel: int = 1) -> nn.Sequential:
                          nn.Conv2d(hidden, cout, 1))
 
 
-class _UpBlock(nn.Module):
+class UpBlock(nn.Module):
     """LinkNet decoder block: 1x1 reduce, 3x3 stride-2 transposed conv, 1x1 expand.
 
     The transposed convolution's output size is set to the skip connection's, which picks
@@ -135,8 +135,8 @@ class StructPoseNet(nn.Module):
         self.layer3, self.layer4 = trunk.layer3, trunk.layer4
         c = config
         self.scene_head = _head(128, c.scene_channels, 3, kernel=c.scene_kernel)
-        self.up16 = _UpBlock(512, c.decoder_mid16, 256)
-        self.up8 = _UpBlock(256, c.decoder_mid8, 128)
+        self.up16 = UpBlock(512, c.decoder_mid16, 256)
+        self.up8 = UpBlock(256, c.decoder_mid8, 128)
         self.depth_head16 = _head(256, c.depth_head16_channels, 1)
         self.depth_head8 = _head(128, c.depth_head8_channels, 1)
         w1, w2, w3 = c.weight_channels
@@ -171,10 +171,13 @@ class StructPoseNet(nn.Module):
         self.mean_depth.fill_(float(mean_depth))
 
     # -- stages ----------------------------------------------------------------------------
+    def normalise(self, image: torch.Tensor) -> torch.Tensor:
+        """An RGB image batch in [0, 1] with the ImageNet mean and deviation taken out."""
+        return (image - self.pixel_mean) / self.pixel_std
+
     def encode(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """ResNet-34 features at 1/8, 1/16, 1/32 of an RGB image batch in [0, 1]."""
-        x = (image - self.pixel_mean) / self.pixel_std
-        l2 = self.layer2(self.layer1(self.stem(x)))
+        l2 = self.layer2(self.layer1(self.stem(self.normalise(image))))
         l3 = self.layer3(l2)
         return l2, l3, self.layer4(l3)
 
@@ -203,7 +206,16 @@ class StructPoseNet(nn.Module):
         """All network outputs (no alignment): the part that can be exported as one graph."""
         l2, l3, l4 = self.encode(image)
         d16, d8 = self.decode(l2, l3, l4)
-        scene_centred, prox, prox_half = self.heads(l2, d16, d8)
+        return self.from_maps(*self.heads(l2, d16, d8), K_input)
+
+    def from_maps(self, scene_centred: torch.Tensor, prox: torch.Tensor,
+                  prox_half: torch.Tensor, K_input: torch.Tensor) -> NetworkOutput:
+        """The outputs from the heads' maps: depth, camera points, weights, world points.
+
+        Everything after the image part (:meth:`heads`); the int8 path
+        (:mod:`structpose_ros.model.quantize`) runs the image part quantised and this in
+        float32.
+        """
         depth = proximity_to_depth(prox, self.mean_depth)
         rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(depth.dtype))
         cam = depth * rays

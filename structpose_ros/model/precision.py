@@ -1,10 +1,13 @@
-"""The arithmetic the network runs in: float32, bfloat16 or float16 autocast.
+"""The arithmetic the network runs in: float32, bfloat16 or float16 autocast, or int8.
 
 The solvers always run in float64 (:mod:`structpose_ros.model.solver`); only the network's
-convolutions change. ``auto`` follows one rule: bfloat16 on a CPU whose flags (Linux
-``/proc/cpuinfo``) include ``amx_bf16`` or ``avx512_bf16`` and on a CUDA device that supports
-it, float16 on other CUDA devices, else float32 (a CPU without bf16 units emulates it, slower
-than float32). ``structpose bench latency`` measures each.
+convolutions change (int8: :mod:`structpose_ros.model.quantize`). ``auto`` follows one rule:
+bfloat16 on a CPU whose flags (Linux ``/proc/cpuinfo``) include ``amx_bf16`` or
+``avx512_bf16`` and on a CUDA device that supports it, float16 on other CUDA devices; on
+other CPUs int8 where the CPU has AVX2 and the checkpoint's int8 calibration passed its
+agreement check with float32 (``structpose quantize``: :data:`INT8_TOLERANCE` on validation
+frames), else float32 (a CPU without bf16 units emulates bfloat16, slower than float32).
+``structpose bench latency`` measures each.
 """
 
 from __future__ import annotations
@@ -22,6 +25,14 @@ BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 #: CPU flags worth printing beside a latency table.
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16",
              "amx_int8", "amx_tile")
+
+
+#: CPU flag fbgemm's int8 kernels need.
+INT8_FLAG = "avx2"
+#: How far int8 may move poses from float32 on validation frames for ``auto`` to take it:
+#: the largest position (m) and rotation (deg) difference of any frame, and the relative
+#: change of the median position and rotation error (the bfloat16 bar of issue 13).
+INT8_TOLERANCE = {"max_position_m": 0.02, "max_rotation_deg": 0.5, "median_change": 0.05}
 
 
 class PrecisionError(ValueError):
@@ -50,35 +61,51 @@ def cpu_model_name(cpuinfo: str | Path = "/proc/cpuinfo") -> str:
     return _cpuinfo_field("model name", cpuinfo) or "unknown CPU"
 
 
-def resolve_precision(name: str, device: torch.device,
-                      flags: set[str] | None = None) -> tuple[str, str]:
-    """(precision to run, why) for ``name`` on ``device``; PrecisionError when impossible."""
+def resolve_precision(name: str, device: torch.device, flags: set[str] | None = None,
+                      int8_checked: bool = False) -> tuple[str, str]:
+    """(precision to run, why) for ``name`` on ``device``; PrecisionError when impossible.
+
+    ``int8_checked``: the checkpoint's int8 calibration passed its agreement check (only
+    ``auto`` reads it).
+    """
     if name not in PRECISIONS:
         raise PrecisionError(f"precision must be one of {list(PRECISIONS)}, got {name!r}")
     cuda = device.type == "cuda"
     if name == "float16" and not cuda:
         raise PrecisionError("precision float16 runs on CUDA only (use bfloat16 or float32 on "
                              "a CPU)")
+    flags = cpu_flags() if flags is None else flags
+    if name == "int8":
+        if cuda:
+            raise PrecisionError("precision int8 runs on the CPU only (use bfloat16 or float16 "
+                                 "on CUDA)")
+        if INT8_FLAG not in flags:
+            raise PrecisionError(f"precision int8 needs a CPU with {INT8_FLAG} (fbgemm's int8 "
+                                 "kernels); this one has none")
     if name != "auto":
         return name, "requested"
     if cuda:
         if torch.cuda.is_bf16_supported():
             return "bfloat16", "auto: the GPU supports bfloat16"
         return "float16", "auto: a GPU without bfloat16"
-    flags = cpu_flags() if flags is None else flags
     found = [f for f in BF16_FLAGS if f in flags]
     if found:
         return "bfloat16", f"auto: the CPU has {', '.join(found)}"
-    return "float32", f"auto: the CPU has none of {', '.join(BF16_FLAGS)}"
+    if int8_checked and INT8_FLAG in flags:
+        return "int8", (f"auto: the CPU has {INT8_FLAG} but none of {', '.join(BF16_FLAGS)}, "
+                        "and the checkpoint's int8 calibration passed its agreement check")
+    return "float32", (f"auto: the CPU has none of {', '.join(BF16_FLAGS)}"
+                       + ("" if int8_checked else
+                          "; the checkpoint has no int8 calibration that passed its check"))
 
 
 def autocast(precision: str, device: torch.device) -> Any:
-    """The context the network runs in for ``precision`` (a no-op for float32)."""
-    if precision == "float32":
+    """The context the network runs in for ``precision`` (a no-op for float32 and int8)."""
+    if precision in ("float32", "int8"):
         return contextlib.nullcontext()
     dtype = torch.bfloat16 if precision == "bfloat16" else torch.float16
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
-__all__ = ["BF16_FLAGS", "ISA_FLAGS", "PRECISIONS", "PrecisionError", "autocast", "cpu_flags",
-           "cpu_model_name", "resolve_precision"]
+__all__ = ["BF16_FLAGS", "INT8_FLAG", "INT8_TOLERANCE", "ISA_FLAGS", "PRECISIONS",
+           "PrecisionError", "autocast", "cpu_flags", "cpu_model_name", "resolve_precision"]

@@ -18,6 +18,7 @@ import torch
 
 from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
 from structpose_ros.core.grid import block_median_depth
+from structpose_ros.model import quantize
 from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from structpose_ros.model.config import KABSCH, SOLVERS, SolverConfig, SolverError
 from structpose_ros.model.network import STRIDE, NetworkOutput, StructPoseNet, align
@@ -111,7 +112,8 @@ class Relocalizer:
         solver: the pose solver, or its name (``kabsch``, ``robust``: with the checkpoint's
             settings where it stores robust ones, else the defaults); None or "" = the
             checkpoint's solver (``kabsch`` for checkpoints that store none).
-        precision: the network's arithmetic, ``float32``, ``bfloat16``, ``float16`` (CUDA) or
+        precision: the network's arithmetic, ``float32``, ``bfloat16``, ``float16`` (CUDA),
+            ``int8`` (CPU, a calibrated checkpoint: :mod:`structpose_ros.model.quantize`) or
             ``auto`` (:mod:`structpose_ros.model.precision`); the solver stays float64.
     """
 
@@ -123,11 +125,19 @@ class Relocalizer:
                            else load_checkpoint(checkpoint))
         self.solver = resolve_solver(solver, self.checkpoint)
         self.device = select_device(device, log)
-        self.precision, why = resolve_precision(precision, self.device)
+        calibration = self.checkpoint.extra.get(quantize.CHECKPOINT_KEY)
+        checked = isinstance(calibration, dict) and bool(
+            (calibration.get("check") or {}).get("passed"))
+        self.precision, why = resolve_precision(precision, self.device, int8_checked=checked)
         if precision != "float32":
             (log or _LOG.info)(f"structpose_ros: network precision {self.precision} ({why})")
-        self.channels_last = channels_last
         self.net: StructPoseNet = self.checkpoint.build_network().to(self.device)
+        self._int8: quantize.QuantisedMaps | None = None
+        if self.precision == "int8":
+            self._int8 = quantize.QuantisedMaps(self.net, calibration,
+                                                str(self.checkpoint.path or "checkpoint"))
+            channels_last = False   # the quantised graph keeps its own layout
+        self.channels_last = channels_last
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
         self.config = self.checkpoint.model_config
@@ -164,9 +174,12 @@ class Relocalizer:
         if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         K_t = torch.from_numpy(K_input).float()[None].to(self.device)
-        with autocast(self.precision, self.device):
-            out = self.net.network(image, K_t)
-        if self.precision != "float32":
+        if self._int8 is not None:
+            out = self.net.from_maps(*self._int8(image), K_t)
+        else:
+            with autocast(self.precision, self.device):
+                out = self.net.network(image, K_t)
+        if self.precision not in ("float32", "int8"):
             out = out.float()
         if cells is not None:
             measured = torch.from_numpy(cells)[None, None].to(self.device)

@@ -27,9 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch threads (default: all cores)")
-    parser.add_argument("--precisions", default="float32,bfloat16",
+    parser.add_argument("--precisions", default="float32,bfloat16,int8",
                         help="comma-separated precisions to time (float32, bfloat16, float16 "
-                             "on CUDA, auto; default: %(default)s)")
+                             "on CUDA, int8 on CPUs with AVX2, auto; default: %(default)s)")
     parser.add_argument("--checkpoint", default="",
                         help="also compare the poses of each precision with float32 for this "
                              "trained checkpoint, at its own input size")

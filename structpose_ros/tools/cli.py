@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                "run a checkpoint over a bag offline; write poses, debug images, ground truth"),
     "calibrate": ("structpose_ros.tools.calibrate",
                   "fit the published covariance's scale on held-out bags"),
+    "quantize": ("structpose_ros.tools.quantize",
+                 "calibrate a checkpoint's int8 network and check it against float32"),
     "demo": ("structpose_ros.tools.demo",
              "synthetic scene -> bags -> training -> node over DDS -> error table"),
     "bench node": ("structpose_ros.tools.bench_node",

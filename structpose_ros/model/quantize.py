@@ -1,0 +1,151 @@
+"""int8: post-training quantisation of the network's image part (PyTorch FX, x86 engine).
+
+The image part (ResNet-34 trunk, LinkNet decoder, the three heads' convolutions) runs in int8
+on fbgemm/oneDNN kernels (x86 with AVX2; VNNI and AMX speed them up further). The heads'
+final 1x1 convolutions (:data:`FLOAT_MODULES`) take int8 features but compute in float32, so
+that scene coordinates and depth are not rounded to 256 levels; the sigmoids, the depth, the
+weighting CNN and the solvers stay float32 / float64 (:meth:`StructPoseNet.from_maps`).
+
+Quantisation needs each activation's range, observed on real frames: :func:`calibrate`
+runs :data:`CALIBRATION_FRAMES` frames through the observed network and returns the
+observers' state, which the checkpoint stores under :data:`CHECKPOINT_KEY` (``structpose
+train`` does it on training frames; ``structpose quantize`` for an existing checkpoint).
+:class:`QuantisedMaps` rebuilds the int8 network from that state, so the same checkpoint
+gives the same int8 network and the same frame the same pose on every run.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from typing import Any, Iterable
+
+import torch
+from torch import nn
+
+from structpose_ros.model.network import StructPoseNet, UpBlock
+
+#: Where the checkpoint's ``extra`` holds the calibration.
+CHECKPOINT_KEY = "int8_calibration"
+CALIBRATION_FORMAT = 1
+#: Frames whose activations set the quantisation ranges.
+CALIBRATION_FRAMES = 32
+#: Modules that take int8 input but compute in float32: the heads' output convolutions.
+FLOAT_MODULES = ("scene_head.4", "depth_head8.4", "depth_head16.4")
+ENGINE = "x86"
+
+
+class QuantisationError(ValueError):
+    """A calibration that cannot be used; the message says why."""
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+class _ImageMaps(nn.Module):
+    """Normalised image -> (centred scene coordinates, proximity logits at 1/8 and 1/16).
+
+    The transposed convolutions get a fixed ``output_padding`` for the input size instead of
+    ``output_size`` (which quantised modules do not take): the same sizes as the float path.
+    """
+
+    def __init__(self, net: StructPoseNet) -> None:
+        super().__init__()
+        net = copy.deepcopy(net).float().eval()
+        w, h = net.config.input_size
+        for block, fine in ((net.up16, 16), (net.up8, 8)):
+            coarse = fine * 2
+            block.up.output_padding = (
+                _ceil_div(h, fine) - (2 * _ceil_div(h, coarse) - 1),
+                _ceil_div(w, fine) - (2 * _ceil_div(w, coarse) - 1))
+        self.stem, self.layer1, self.layer2 = net.stem, net.layer1, net.layer2
+        self.layer3, self.layer4 = net.layer3, net.layer4
+        self.up16, self.up8 = net.up16, net.up8
+        self.scene_head, self.depth_head8 = net.scene_head, net.depth_head8
+        self.depth_head16 = net.depth_head16
+
+    @staticmethod
+    def _up(block: UpBlock, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        return block.expand(block.up_bn(block.up(block.reduce(x)))) + skip
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The three maps of a normalised image batch (see the class docstring)."""
+        l2 = self.layer2(self.layer1(self.stem(x)))
+        l3 = self.layer3(l2)
+        d16 = self._up(self.up16, self.layer4(l3), l3)
+        d8 = self._up(self.up8, d16, l2)
+        return self.scene_head(l2), self.depth_head8(d8), self.depth_head16(d16)
+
+
+def _prepare(net: StructPoseNet) -> torch.fx.GraphModule:
+    """The image part with observers in place (FX graph mode, the x86 qconfig)."""
+    from torch.ao.quantization import get_default_qconfig_mapping
+    from torch.ao.quantization.quantize_fx import prepare_fx
+
+    torch.backends.quantized.engine = ENGINE
+    mapping = get_default_qconfig_mapping(ENGINE)
+    for name in FLOAT_MODULES:
+        mapping = mapping.set_module_name(name, None)
+    w, h = net.config.input_size
+    with warnings.catch_warnings():   # FX's deprecation notice, once per process
+        warnings.simplefilter("ignore")
+        return prepare_fx(_ImageMaps(net), mapping, (torch.zeros(1, 3, h, w),))
+
+
+@torch.no_grad()
+def calibrate(net: StructPoseNet, images: Iterable[torch.Tensor]) -> dict[str, Any]:
+    """The calibration a checkpoint stores under :data:`CHECKPOINT_KEY`.
+
+    Observes the activation ranges of ``images``: (1, 3, H, W) RGB in [0, 1] at the
+    network's input size.
+    """
+    prepared = _prepare(net.cpu())
+    prepared.eval()
+    frames = 0
+    for image in images:
+        prepared(net.normalise(image.float().cpu()))
+        frames += 1
+    if frames == 0:
+        raise QuantisationError("int8 calibration needs at least one frame, got none")
+    observers = {k: v.clone() for k, v in prepared.state_dict().items()
+                 if "activation_post_process" in k}
+    return {"format": CALIBRATION_FORMAT, "engine": ENGINE, "frames": frames,
+            "input_size": list(net.config.input_size), "observers": observers}
+
+
+class QuantisedMaps:
+    """The int8 image part of ``net`` built from a stored calibration (CPU only)."""
+
+    def __init__(self, net: StructPoseNet, calibration: Any, source: str = "checkpoint") -> None:
+        from torch.ao.quantization.quantize_fx import convert_fx
+
+        if not isinstance(calibration, dict) or calibration.get("format") != CALIBRATION_FORMAT:
+            raise QuantisationError(
+                f"{source}: holds no int8 calibration (extra[{CHECKPOINT_KEY!r}]); run "
+                "'structpose quantize CHECKPOINT SCENE_OR_BAG' once")
+        if list(calibration.get("input_size", [])) != list(net.config.input_size):
+            raise QuantisationError(
+                f"{source}: int8 calibration is for input {calibration.get('input_size')}, the "
+                f"network's is {list(net.config.input_size)}")
+        prepared = _prepare(net)
+        missing, unexpected = prepared.load_state_dict(calibration["observers"], strict=False)
+        missing = [k for k in missing if "activation_post_process" in k]
+        if missing or unexpected:
+            raise QuantisationError(f"{source}: int8 calibration does not fit this network "
+                                    f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+        prepared.eval()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.graph = convert_fx(prepared)
+        self.net = net
+
+    @torch.no_grad()
+    def __call__(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(centred scene coordinates, proximity 1/8, proximity 1/16) of an RGB batch."""
+        scene, logit8, logit16 = self.graph(self.net.normalise(image.float()))
+        return scene, torch.sigmoid(logit8), torch.sigmoid(logit16)
+
+
+__all__ = ["CALIBRATION_FRAMES", "CHECKPOINT_KEY", "FLOAT_MODULES", "QuantisationError",
+           "QuantisedMaps", "calibrate"]
