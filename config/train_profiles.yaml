@@ -11,6 +11,7 @@ paper:
   seed: 0
   batch_size: 4
   workers: 0
+  precision: auto
   stage1_epochs: 50
   stage1_lr: 0.0001
   stage1_schedule: step
@@ -52,6 +53,7 @@ cpu:
   seed: 0
   batch_size: 8
   workers: 0
+  precision: auto
   stage1_epochs: 30
   stage1_lr: 0.0003
   stage1_schedule: cosine
@@ -93,6 +95,7 @@ demo:
   seed: 0
   batch_size: 8
   workers: 0
+  precision: auto
   stage1_epochs: 12
   stage1_lr: 0.0003
   stage1_schedule: cosine

@@ -19,7 +19,7 @@ from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate
 from structpose_ros.training.losses import geometry_loss, pose_loss
 from structpose_ros.training.sources import FrameSource, SourceConfig, SourceError
-from structpose_ros.training.trainer import Trainer
+from structpose_ros.training.trainer import Trainer, TrainingError
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -363,3 +363,29 @@ def test_train_with_holdout_but_no_held_out_frames_warns_and_keeps_the_solver(tm
     err = capsys.readouterr().err
     assert "warning: the pose solver was not chosen (no validation frames with a pose" in err
     assert load_checkpoint(out / "model.pt").extra["solver"]["name"] == "kabsch"
+
+
+def test_bfloat16_training_runs_both_stages_and_lowers_the_loss_like_float32(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=1,
+                                    stage1_schedule="constant", keep_checkpoints=1,
+                                    save_geometry_model=True, shift_max_px=0,
+                                    jitter_brightness=0.0, jitter_contrast=0.0,
+                                    jitter_saturation=0.0, precision="bfloat16")
+    data = _data(scene, cfg)
+    lines: list[str] = []
+    trainer = Trainer(cfg, data, tmp_path / "run", progress=False, log=lines.append)
+    assert trainer.precision == "bfloat16" and "training precision bfloat16" in lines[0]
+    before = _fixed_batch_loss(trainer.build_network(), data, cfg)
+    result = trainer.run()
+    after = _fixed_batch_loss(load_checkpoint(result.geometry_path).build_network(), data, cfg)
+    assert after < 0.9 * before, (before, after)
+    assert result.epochs == {1: 4, 2: 1}
+
+
+def test_float16_training_off_cuda_is_refused_by_name(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, precision="float16")
+    with pytest.raises(TrainingError, match="TrainConfig.precision: precision float16 runs on "
+                                            "CUDA only"):
+        Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False, log=lambda m: None)
+    with pytest.raises(tc.ConfigError, match="TrainConfig.precision must be one of"):
+        tc.profile("cpu").replace(precision="int8")

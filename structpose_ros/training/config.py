@@ -20,6 +20,7 @@ from structpose_ros.model.config import PADDING_MODES, SolverConfig
 
 SCHEDULES = ("constant", "step", "cosine")
 STORAGES = ("float16", "float32")
+TRAINING_PRECISIONS = ("float32", "bfloat16", "float16", "auto")
 
 
 class ConfigError(ValueError):
@@ -49,6 +50,12 @@ class TrainConfig:
     batch_size: int = 4
     #: DataLoader worker processes (0: load in the training process).
     workers: int = 0
+    #: The network's arithmetic in both stages (losses, solver and optimiser stay float32 /
+    #: float64): ``float32``, ``bfloat16`` autocast, ``float16`` autocast with gradient
+    #: scaling (CUDA), or ``auto``: bfloat16 on CPUs with bf16 units and GPUs that support it,
+    #: float16 on other GPUs, else float32 (the rule of structpose_ros.model.precision; on a
+    #: CPU without bf16 units bfloat16 is emulated, 4-5x slower).
+    precision: str = "auto"
     # -- stage 1: geometry --------------------------------------------------------------
     stage1_epochs: int = 50
     stage1_lr: float = 1e-4
@@ -129,6 +136,9 @@ class TrainConfig:
         if self.padding_mode not in PADDING_MODES:
             raise ConfigError(f"TrainConfig.padding_mode must be one of {PADDING_MODES}, got "
                               f"{self.padding_mode!r}")
+        if self.precision not in TRAINING_PRECISIONS:
+            raise ConfigError(f"TrainConfig.precision must be one of {TRAINING_PRECISIONS}, "
+                              f"got {self.precision!r}")
         if self.model_storage not in STORAGES:
             raise ConfigError(f"TrainConfig.model_storage must be one of {STORAGES}, got "
                               f"{self.model_storage!r}")

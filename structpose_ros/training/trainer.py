@@ -37,6 +37,7 @@ from structpose_ros.core.geometry import rotation_error_deg
 from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from structpose_ros.model.config import ModelConfig
 from structpose_ros.model.network import StructPoseNet, align, load_backbone_weights
+from structpose_ros.model.precision import PrecisionError, autocast, resolve_precision
 from structpose_ros.model.solver import KABSCH
 from structpose_ros.training.config import TrainConfig, from_dict
 from structpose_ros.training.dataset import (
@@ -191,6 +192,14 @@ class Trainer:
         assert data.K_input is not None
         self.camera = CameraModel(K=data.K_input, width=config.input_width,
                                   height=config.input_height)
+        try:
+            self.precision, why = resolve_precision(config.precision, self.device)
+        except PrecisionError as err:
+            raise TrainingError(f"TrainConfig.precision: {err}") from None
+        if config.precision != "float32":
+            self.log(f"training precision {self.precision} ({why})")
+        self.scaler = torch.amp.GradScaler(self.device.type) \
+            if self.precision == "float16" else None
 
     # ----------------------------------------------------------------------------- setup
     def build_network(self) -> StructPoseNet:
@@ -238,6 +247,7 @@ class Trainer:
         state = {"format": STATE_FORMAT, "stage": stage, "epochs_done": epochs_done,
                  "epochs_run": {str(k): int(v) for k, v in epochs_run.items()},
                  "stage_complete": stage_complete, "optimizer": opt.state_dict(),
+                 "grad_scaler": self.scaler.state_dict() if self.scaler else {},
                  "rng": rng_state(), "config": self.config.to_dict(),
                  "elapsed_s": {str(k): float(v) for k, v in elapsed.items()},
                  "data": self.data.fingerprint, **self._summary()}
@@ -326,6 +336,8 @@ class Trainer:
             opt = self.optimizer(net, stage)
             if opt_state is not None:
                 opt.load_state_dict(opt_state)
+                if self.scaler is not None and state and state.get("grad_scaler"):
+                    self.scaler.load_state_dict(state["grad_scaler"])
             self._run_stage(net, opt, stage, start, epochs, elapsed, steps_log, epochs_log,
                             result.epochs)
             if stage == 1 and result.geometry_path is not None:
@@ -427,28 +439,26 @@ class Trainer:
               batch: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.config
         if stage == 1:
-            l2, l3, l4 = net.encode(batch["image"])
-            d16, d8 = net.decode(l2, l3, l4)
-            scene, prox, prox_half = net.heads(l2, d16, d8)
-            loss = geometry_loss(scene, prox, prox_half, batch, cfg.alpha_half_depth,
-                                 cfg.mask_loss)
-            opt.zero_grad(set_to_none=True)
-            loss.total.backward()
-            self._clip(net)
-            opt.step()
+            with autocast(self.precision, self.device):
+                l2, l3, l4 = net.encode(batch["image"])
+                d16, d8 = net.decode(l2, l3, l4)
+                scene, prox, prox_half = net.heads(l2, d16, d8)
+            loss = geometry_loss(scene.float(), prox.float(), prox_half.float(), batch,
+                                 cfg.alpha_half_depth, cfg.mask_loss)
+            self._update(net, opt, loss.total)
             return {"loss": float(loss.total.detach()), "scene_l1": float(loss.scene),
                     "depth_l1": float(loss.depth), "depth_half_l1": float(loss.depth_half)}
-        out = net.network(batch["image"], batch["K"])
+        with autocast(self.precision, self.device):
+            out = net.network(batch["image"], batch["K"])
+        if self.precision != "float32":
+            out = out.float()
         sol = align(out, solver=self.stage2_solver, inside=batch["inside8"])
         R, t, ok = sol.R, sol.t, sol.ok
         ploss = pose_loss(R, t, ok, batch["pose"])
         row = {"loss": float(ploss.total.detach()), "rotation_l1": float(ploss.rotation),
                "translation_l1": float(ploss.translation), "failed": float((~ok).sum())}
         if bool(ok.any()):
-            opt.zero_grad(set_to_none=True)
-            ploss.total.backward()
-            self._clip(net)
-            opt.step()
+            self._update(net, opt, ploss.total)
             with torch.no_grad():
                 gt = batch["pose"].to(R.dtype)
                 pos = (t[ok] - gt[ok, :3, 3]).norm(dim=-1).mean()
@@ -456,6 +466,20 @@ class Trainer:
                                          gt[ok, :3, :3].cpu().numpy()).mean()
             row.update(position_error_m=float(pos), rotation_error_deg=float(rot))
         return row
+
+    def _update(self, net: StructPoseNet, opt: torch.optim.Adam, loss: torch.Tensor) -> None:
+        """One optimiser step on ``loss`` (gradient-scaled for float16, clipped if set)."""
+        opt.zero_grad(set_to_none=True)
+        if self.scaler is None:
+            loss.backward()
+            self._clip(net)
+            opt.step()
+            return
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(opt)
+        self._clip(net)
+        self.scaler.step(opt)
+        self.scaler.update()
 
     def _clip(self, net: StructPoseNet) -> None:
         if self.config.grad_clip_norm:
