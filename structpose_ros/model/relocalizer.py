@@ -119,7 +119,7 @@ class Relocalizer:
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "auto",
                  channels_last: bool = True, log: Callable[[str], None] | None = None,
-                 solver: SolverConfig | str | None = None, precision: str = "float32"
+                 solver: SolverConfig | str | None = None, precision: str = "auto"
                  ) -> None:
         self.checkpoint = (checkpoint if isinstance(checkpoint, Checkpoint)
                            else load_checkpoint(checkpoint))

@@ -57,7 +57,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_path", "", "Checkpoint file written by 'structpose train' (required).",
               read_only=True),
     ParamSpec("device", "auto", f"Where the model runs: {DEVICE_HELP}.", read_only=True),
-    ParamSpec("precision", "float32", "The network's arithmetic: "
+    ParamSpec("precision", "auto", "The network's arithmetic: "
               + "; ".join(f"{k} = {v}" for k, v in PRECISIONS.items())
               + ". The pose solver always runs in float64; the choice is logged and on "
               "/diagnostics.", read_only=True),
@@ -168,7 +168,7 @@ class NodeConfig:
 
     model_path: str = ""
     device: str = "auto"
-    precision: str = "float32"
+    precision: str = "auto"
     map_frame: str = "map"
     scene_to_map: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     camera_to_base: tuple[float, ...] = ()

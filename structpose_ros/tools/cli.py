@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = argparse.ArgumentParser(prog=f"structpose {name}", description=text)
     module.add_arguments(sub)
     args = sub.parse_args(rest)
+    args.command_argv = rest   # for commands that start themselves again (train --nproc)
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:

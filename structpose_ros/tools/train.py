@@ -32,6 +32,7 @@ from structpose_ros.tools.options import (
     flag_overrides,
     source_config_from_args,
 )
+from structpose_ros.training.distributed import DEFAULT_TIMEOUT_S, World
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--write-profiles", type=Path, metavar="YAML",
                         help="write every profile's values to YAML and exit")
+    parser.add_argument("--nproc", type=int, default=1, metavar="N",
+                        help="data-parallel on this machine: N ranks (torchrun --standalone "
+                             "--nproc-per-node N; one per GPU on CUDA); batch_size stays the "
+                             "global batch (README, 'Training on several GPUs or machines')")
+    parser.add_argument("--dist-timeout-s", type=float, default=DEFAULT_TIMEOUT_S,
+                        help="data-parallel: seconds a rank waits for the others before the "
+                             "job fails (default %(default)s)")
     add_source_arguments(parser, "train")
     add_config_arguments(parser)
 
@@ -71,9 +79,23 @@ def _select_solver(args: argparse.Namespace, model: Path, device: object) -> Non
     print(f"stored in {model}: {chosen.describe()}")
 
 
+def _without_nproc(argv: list[str]) -> list[str]:
+    """``argv`` less its ``--nproc N`` / ``--nproc=N`` (what each rank is started with)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--nproc":
+            skip = True
+        elif not arg.startswith("--nproc="):
+            out.append(arg)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
-    """Train; returns the exit status."""
+    """Train (as one rank of a data-parallel job under torchrun); returns the exit status."""
     from structpose_ros.training import config as tc
+    from structpose_ros.training import distributed
 
     if args.write_profiles is not None:
         args.write_profiles.parent.mkdir(parents=True, exist_ok=True)
@@ -83,14 +105,45 @@ def run(args: argparse.Namespace) -> int:
     if args.source is None or args.out_dir is None:
         print("structpose train: SCENE_OR_BAG and OUT_DIR are required", file=sys.stderr)
         return 2
+    try:
+        world = distributed.world_from_env()
+    except distributed.DistributedError as err:
+        print(f"structpose train: {err}", file=sys.stderr)
+        return 2
+    if args.nproc < 1 or (args.nproc > 1 and world.active):
+        print(f"structpose train: --nproc {args.nproc}: " + (
+            "must be >= 1" if args.nproc < 1 else "already running under torchrun (leave "
+            "--nproc out there)"), file=sys.stderr)
+        return 2
+    if args.nproc > 1:
+        return distributed.launch_local(args.nproc, _without_nproc(args.command_argv))
+    prefix = f"structpose train ({world.describe()})" if world.active else "structpose train"
+    try:
+        return _train(args, world)
+    except RuntimeError as err:   # torch.distributed's errors: a rank died or timed out
+        if not world.active:
+            raise
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"{prefix}: lost the other ranks ({first}); the job stops: continue it with "
+              "--resume", file=sys.stderr)
+        return 1
+    finally:
+        distributed.shutdown()
+
+
+def _train(args: argparse.Namespace, world: World) -> int:
     from structpose_ros.bag.reader import BagError
     from structpose_ros.datasets.sevenscenes import DatasetError
     from structpose_ros.model.checkpoint import CheckpointError
     from structpose_ros.model.relocalizer import select_device
+    from structpose_ros.training import config as tc
+    from structpose_ros.training import distributed
     from structpose_ros.training.dataset import TrainingData
     from structpose_ros.training.sources import FrameSource, SourceError
     from structpose_ros.training.trainer import Trainer, TrainingError
 
+    say = print if world.main else (lambda *_a, **_k: None)
+    progress = not args.no_progress and world.main
     try:
         saved = args.out_dir / "config.yaml"
         explicit = args.profile is not None or args.config is not None or flag_overrides(args)
@@ -98,25 +151,32 @@ def run(args: argparse.Namespace) -> int:
             config = tc.build_config("paper", saved)
         else:
             config = config_from_args(args)
-        device = select_device(args.device, log=print)
+        device = distributed.rank_device(world, select_device(args.device, log=say))
+        distributed.init(world, device, args.dist_timeout_s)
+        if world.active:
+            say(f"data-parallel: {world.size} ranks ({'NCCL' if device.type == 'cuda' else 'gloo'}"
+                f"), global batch {config.batch_size} ({config.batch_size // world.size} per "
+                "rank)")
         source = FrameSource(args.source, source_config_from_args(args))
-        print(f"structpose train: {source.describe()}")
-        print("configuration:\n" + config.describe())
+        say(f"structpose train: {source.describe()}")
+        say("configuration:\n" + config.describe())
         data = TrainingData(source, config.input_size, cache=config.cache_frames,
-                            progress=not args.no_progress, keep_depth=config.needs_full_depth)
-        print("\n".join(source.report_lines()))
-        print(f"{len(data)} training frames; scene mean {list(data.stats.scene_mean)} m, "
-              f"mean depth {data.stats.mean_depth:.3f} m; K at input size "
-              f"{np.round(np.asarray(data.K_input), 3).tolist()}")
-        trainer = Trainer(config, data, args.out_dir, device, progress=not args.no_progress,
-                          provenance={"source": str(args.source), "frames": source.describe()})
+                            progress=progress, keep_depth=config.needs_full_depth)
+        say("\n".join(source.report_lines()))
+        say(f"{len(data)} training frames; scene mean {list(data.stats.scene_mean)} m, "
+            f"mean depth {data.stats.mean_depth:.3f} m; K at input size "
+            f"{np.round(np.asarray(data.K_input), 3).tolist()}")
+        trainer = Trainer(config, data, args.out_dir, device, progress=progress,
+                          provenance={"source": str(args.source), "frames": source.describe()},
+                          world=world)
         result = trainer.run(resume=args.resume)
-        if args.holdout == "exclude":
+        if args.holdout == "exclude" and world.main:
             _select_solver(args, result.model_path, device)
     except (tc.ConfigError, SourceError, DatasetError, BagError, TrainingError,
-            CheckpointError, ValueError) as err:
-        print(f"structpose train: {err}", file=sys.stderr)
+            CheckpointError, ValueError, distributed.DistributedError) as err:
+        where = f" ({world.describe()})" if world.active else ""
+        print(f"structpose train{where}: {err}", file=sys.stderr)
         return 1
-    print(f"done: {result.epochs} epochs per stage, {result.seconds} s per stage; "
-          f"model {result.model_path}")
+    say(f"done: {result.epochs} epochs per stage, {result.seconds} s per stage; "
+        f"model {result.model_path}")
     return 0

@@ -30,13 +30,19 @@ from typing import Any, Callable, cast
 import numpy as np
 import torch
 import yaml
+from torch import nn
 from tqdm import tqdm
 
 from structpose_ros.core.camera import CameraModel
 from structpose_ros.core.geometry import rotation_error_deg
 from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from structpose_ros.model.config import ModelConfig
-from structpose_ros.model.network import StructPoseNet, align, load_backbone_weights
+from structpose_ros.model.network import (
+    NetworkOutput,
+    StructPoseNet,
+    align,
+    load_backbone_weights,
+)
 from structpose_ros.model.precision import PrecisionError, autocast, resolve_precision
 from structpose_ros.model.solver import KABSCH
 from structpose_ros.training.config import TrainConfig, from_dict
@@ -45,6 +51,14 @@ from structpose_ros.training.dataset import (
     TrainingData,
     collate,
     epoch_order,
+)
+from structpose_ros.training.distributed import (
+    World,
+    all_gather_ints,
+    all_sum,
+    broadcast_object,
+    broadcast_values,
+    local_slice,
 )
 from structpose_ros.training.losses import geometry_loss, pose_loss
 
@@ -122,13 +136,18 @@ class TrainResult:
 
 
 class _CsvLog:
-    def __init__(self, path: Path, columns: list[str], append: bool) -> None:
-        self.path, self.columns = path, columns
-        if not (append and path.is_file()):
+    """A CSV file of rows (``enabled`` False: writes nothing, for ranks other than 0)."""
+
+    def __init__(self, path: Path, columns: list[str], append: bool, enabled: bool = True
+                 ) -> None:
+        self.path, self.columns, self.enabled = path, columns, enabled
+        if enabled and not (append and path.is_file()):
             with open(path, "w", newline="") as f:
                 csv.writer(f).writerow(columns)
 
     def write(self, row: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([_fmt(row.get(c, "")) for c in self.columns])
 
@@ -159,6 +178,29 @@ EPOCH_COLUMNS = ["stage", "epoch", "steps", "loss", "scene_l1", "depth_l1", "dep
                  "failed", "lr", "seconds", "stage_elapsed_s"]
 
 
+class _StageForward(nn.Module):
+    """What a training step runs forward: the module DistributedDataParallel wraps.
+
+    Stage 1 returns the heads' maps; stage 2 what the pose loss reaches (scene coordinates,
+    proximity, depth, camera points, weights: not the 1/16 proximity, whose head gets no
+    gradient there and would keep DDP waiting for it).
+    """
+
+    def __init__(self, net: StructPoseNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, stage: int, image: torch.Tensor, K: torch.Tensor
+                ) -> tuple[torch.Tensor, ...]:
+        """The stage's outputs for an image batch (see the class docstring)."""
+        if stage == 1:
+            l2, l3, l4 = self.net.encode(image)
+            d16, d8 = self.net.decode(l2, l3, l4)
+            return self.net.heads(l2, d16, d8)
+        out = self.net.network(image, K)
+        return out.scene_coords, out.proximity, out.depth, out.cam_coords, out.weights
+
+
 class Trainer:
     """Runs both stages on prepared training data.
 
@@ -170,22 +212,28 @@ class Trainer:
         progress: show tqdm bars.
         log: callable taking one message line.
         provenance: free-form strings stored in the checkpoints (e.g. the data source).
+        world: this process's rank in a data-parallel run (:mod:`.distributed`, which the
+            caller has joined); only rank 0 logs, shows progress and writes files.
     """
 
     def __init__(self, config: TrainConfig, data: TrainingData, out_dir: str | Path,
                  device: torch.device | str = "cpu", progress: bool = True,
                  log: Callable[[str], None] = print,
-                 provenance: dict[str, str] | None = None) -> None:
+                 provenance: dict[str, str] | None = None, world: World | None = None) -> None:
         self.config = config
         self.data = data
         self.out_dir = Path(out_dir)
         self.device = torch.device(device)
-        self.progress = progress
-        self.log = log
+        self.world = world or World()
+        self.progress = progress and self.world.main
+        self.log = log if self.world.main else (lambda _m: None)
         self.provenance = dict(provenance or {})
         if tuple(data.input_size) != config.input_size:
             raise TrainingError(f"data prepared at {data.input_size}, config wants "
                                 f"{config.input_size}")
+        if config.batch_size % self.world.size:
+            raise TrainingError(f"batch_size {config.batch_size} (the global batch) does not "
+                                f"split into {self.world.size} equal shares, one per rank")
         self.ckpt_dir = self.out_dir / "checkpoints"
         self.solver = config.solver_config()
         self.stage2_solver = self.solver if config.stage2_through_solver else KABSCH
@@ -244,6 +292,9 @@ class Trainer:
     def _save_epoch(self, net: StructPoseNet, opt: torch.optim.Adam, stage: int, epochs_done: int,
                     stage_complete: bool, elapsed: dict[int, float],
                     epochs_run: dict[int, int]) -> Path:
+        path = self.ckpt_dir / f"stage{stage}-epoch{epochs_done:04d}.pt"
+        if not self.world.main:
+            return path
         state = {"format": STATE_FORMAT, "stage": stage, "epochs_done": epochs_done,
                  "epochs_run": {str(k): int(v) for k, v in epochs_run.items()},
                  "stage_complete": stage_complete, "optimizer": opt.state_dict(),
@@ -251,7 +302,6 @@ class Trainer:
                  "rng": rng_state(), "config": self.config.to_dict(),
                  "elapsed_s": {str(k): float(v) for k, v in elapsed.items()},
                  "data": self.data.fingerprint, **self._summary()}
-        path = self.ckpt_dir / f"stage{stage}-epoch{epochs_done:04d}.pt"
         save_checkpoint(path, net, self.camera, extra={"training": state})
         keep = self.config.keep_checkpoints
         if keep:
@@ -266,6 +316,8 @@ class Trainer:
 
     def _save_model(self, net: StructPoseNet, path: Path, stage: int,
                     epochs: dict[int, int]) -> Path:
+        if not self.world.main:
+            return path
         summary = {"stage": stage, "epochs": {str(k): v for k, v in epochs.items()},
                    "config": self.config.to_dict(), "data": self.data.fingerprint,
                    **self._summary()}
@@ -273,7 +325,25 @@ class Trainer:
         return save_checkpoint(path, net, self.camera, extra=extra,
                                half=self.config.model_storage == "float16")
 
-    def _resume_state(self, net: StructPoseNet) -> dict[str, Any] | None:
+    def _resume_state(self, net: StructPoseNet) -> dict[str, Any]:
+        """The newest epoch checkpoint's state, read by rank 0 and sent to every rank."""
+        state, problem = None, None
+        if self.world.main:
+            try:
+                state = self._read_resume_state()
+            except TrainingError as err:
+                problem = str(err)
+        state, problem = broadcast_object(self.world, (state, problem))
+        if problem:
+            raise TrainingError(problem)
+        assert state is not None
+        net.load_state_dict(state.pop("network"))
+        net.set_scene_statistics(*state.pop("scene_statistics_loaded"))
+        if self.world.active:
+            self.log(f"resumed on {self.world.size} ranks (from rank 0's checkpoint)")
+        return state
+
+    def _read_resume_state(self) -> dict[str, Any]:
         found = self._checkpoints()
         if not found:
             raise TrainingError(f"--resume: no epoch checkpoint in {self.ckpt_dir}")
@@ -295,29 +365,47 @@ class Trainer:
         if state["data"] != self.data.fingerprint:
             raise TrainingError(f"{path}: was trained on different data ({state['data']}; now "
                                 f"{self.data.fingerprint})")
-        net.load_state_dict(ckpt.state_dict)
-        net.set_scene_statistics(list(ckpt.scene_mean), ckpt.mean_depth)
+        state["network"] = ckpt.state_dict
+        state["scene_statistics_loaded"] = (list(ckpt.scene_mean), ckpt.mean_depth)
         self.log(f"resuming from {path} (stage {state['stage']}, {state['epochs_done']} epochs"
                  f"{', stage complete' if state['stage_complete'] else ''})")
         state["path"] = str(path)
         return state
 
     # ----------------------------------------------------------------------------- loop
+    def _open(self, resume: bool) -> None:
+        """Rank 0 checks OUT_DIR and writes config.yaml; every rank learns the verdict."""
+        problem = None
+        if self.world.main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            if not resume and self._checkpoints():
+                problem = (f"{self.ckpt_dir} already holds checkpoints: use --resume to "
+                           "continue that run, or another OUT_DIR")
+            else:
+                (self.out_dir / "config.yaml").write_text(
+                    yaml.safe_dump(self.config.to_dict(), sort_keys=False))
+        problem = broadcast_object(self.world, problem)
+        if problem:
+            raise TrainingError(problem)
+
     def run(self, resume: bool = False) -> TrainResult:
         """Train both stages (or continue with ``resume``); returns the output paths."""
         cfg = self.config
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        if not resume and self._checkpoints():
-            raise TrainingError(f"{self.ckpt_dir} already holds checkpoints: use --resume to "
-                                "continue that run, or another OUT_DIR")
-        (self.out_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+        main = self.world.main
+        self._open(resume)
         net = self.build_network()
+        if self.world.active and self.device.type == "cuda":
+            # Stage 1's BatchNorm statistics over the global batch (NCCL); SyncBatchNorm does
+            # not run on CPUs, where each rank normalises its own share (README, "Training on
+            # several GPUs or machines").
+            net = cast(StructPoseNet, torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
         state = self._resume_state(net) if resume else None
-        if state is not None:
+        if state is not None and main:
             for name in ("steps.csv", "epochs.csv"):
                 _truncate_csv(self.out_dir / name, state["stage"], state["epochs_done"])
-        steps_log = _CsvLog(self.out_dir / "steps.csv", STEP_COLUMNS, append=resume)
-        epochs_log = _CsvLog(self.out_dir / "epochs.csv", EPOCH_COLUMNS, append=resume)
+        steps_log = _CsvLog(self.out_dir / "steps.csv", STEP_COLUMNS, append=resume, enabled=main)
+        epochs_log = _CsvLog(self.out_dir / "epochs.csv", EPOCH_COLUMNS, append=resume,
+                             enabled=main)
         elapsed = {1: 0.0, 2: 0.0}
         if state is not None:
             elapsed.update({int(k): v for k, v in state["elapsed_s"].items()})
@@ -370,6 +458,7 @@ class Trainer:
         schedule = cfg.stage1_schedule if stage == 1 else cfg.stage2_schedule
         dataset = GeometryDataset(self.data, cfg, augment=True, stage=stage)
         n, bs = len(dataset), cfg.batch_size
+        model = self.stage_model(net)
         steps_per_epoch = max(1, n // bs)
         name = "geometry" if stage == 1 else "pose"
         bar = tqdm(total=epochs * steps_per_epoch, initial=start * steps_per_epoch,
@@ -377,11 +466,13 @@ class Trainer:
                    dynamic_ncols=True)
         epoch = start
         stop = epochs == 0
+        total_steps = 0
         while epoch < epochs and not stop:
             t_epoch = time.perf_counter()
             dataset.set_epoch(epoch)
             order = epoch_order(n, cfg.seed, stage, epoch)
-            batches = [order[i:i + bs].tolist() for i in range(0, steps_per_epoch * bs, bs)]
+            batches = [local_slice(self.world, order[i:i + bs].tolist())
+                       for i in range(0, steps_per_epoch * bs, bs)]
             loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches,
                                                  collate_fn=collate, num_workers=cfg.workers)
             net.train()
@@ -400,10 +491,14 @@ class Trainer:
                     group["lr"] = group["base_lr"] * factor
                 lr = opt.param_groups[0]["lr"]
                 batch = {key: v.to(self.device) for key, v in batch.items()}
-                row = self._step(net, opt, stage, batch)
+                row = self._mean_row(self.step(model, net, opt, stage, batch))
                 now = time.perf_counter()   # the budget counts loading and bookkeeping too
                 dt, t_last = now - t_last, now
                 elapsed[stage] += dt
+                # Rank 0's clock drives the schedule and the budget on every rank.
+                elapsed[stage], over = broadcast_values(
+                    self.world, [elapsed[stage], float(bool(budget) and elapsed[stage] >= budget)],
+                    self.device)
                 steps += 1
                 for key, v in row.items():
                     sums[key] = sums.get(key, 0.0) + v
@@ -412,10 +507,11 @@ class Trainer:
                                  "seconds": dt, **row})
                 bar.update()
                 bar.set_postfix(epoch=epoch + 1, loss=f"{row['loss']:.4f}")
-                if budget and elapsed[stage] >= budget:
+                if over:
                     stop = True
                     break
             epoch += 1
+            total_steps += steps
             means = {key: v / max(steps, 1) for key, v in sums.items()}
             if "failed" in sums:
                 means["failed"] = int(sums["failed"])
@@ -431,25 +527,62 @@ class Trainer:
                 self.log(f"stage {stage}: time budget of {budget:.0f} s reached after "
                          f"{epoch} epoch(s) (the last one partial)")
         bar.close()
+        self._check_same_steps(stage, total_steps)
         if epochs == 0 or start >= epochs:
             epochs_run[stage] = epoch
             self._save_epoch(net, opt, stage, epoch, True, elapsed, epochs_run)
 
-    def _step(self, net: StructPoseNet, opt: torch.optim.Adam, stage: int,
-              batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def stage_model(self, net: StructPoseNet) -> nn.Module:
+        """What :meth:`step` runs forward: ``net``'s stage outputs, under DDP with several ranks."""
+        model: nn.Module = _StageForward(net)
+        if self.world.active:
+            model = nn.parallel.DistributedDataParallel(
+                model, device_ids=[self.device] if self.device.type == "cuda" else None,
+                find_unused_parameters=True)   # stage 1 leaves the weighting CNN out
+        return model
+
+    def _check_same_steps(self, stage: int, steps: int) -> None:
+        """Every rank ran ``steps`` steps in ``stage`` (rank 0's decisions were followed)."""
+        if not self.world.active:
+            return
+        counts = all_gather_ints(self.world, steps, self.device)
+        if len(set(counts)) > 1:
+            raise TrainingError(f"stage {stage}: the ranks ran different numbers of steps "
+                                f"({dict(enumerate(counts))})")
+        self.log(f"stage {stage}: all {self.world.size} ranks ran {steps} step(s) this run")
+
+    def _mean_row(self, row: dict[str, float]) -> dict[str, float]:
+        """A step's log row over all ranks: the mean of each value, ``failed`` summed."""
+        if not self.world.active:
+            return row
+        keys = [c for c in STEP_COLUMNS if c not in ("stage", "epoch", "step", "lr", "seconds")]
+        sums = all_sum(self.world, [v for k in keys for v in (row.get(k, 0.0), float(k in row))],
+                       self.device)
+        out = {}
+        for i, key in enumerate(keys):
+            total, count = sums[2 * i], sums[2 * i + 1]
+            if count:
+                out[key] = total if key == "failed" else total / count
+        return out
+
+    def step(self, model: nn.Module, net: StructPoseNet, opt: torch.optim.Adam, stage: int,
+             batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One optimiser step of ``stage`` on this rank's ``batch``; returns its log row.
+
+        ``model`` is :meth:`stage_model` of ``net``.
+        """
         cfg = self.config
         if stage == 1:
             with autocast(self.precision, self.device):
-                l2, l3, l4 = net.encode(batch["image"])
-                d16, d8 = net.decode(l2, l3, l4)
-                scene, prox, prox_half = net.heads(l2, d16, d8)
+                scene, prox, prox_half = model(1, batch["image"], batch["K"])
             loss = geometry_loss(scene.float(), prox.float(), prox_half.float(), batch,
                                  cfg.alpha_half_depth, cfg.mask_loss)
             self._update(net, opt, loss.total)
             return {"loss": float(loss.total.detach()), "scene_l1": float(loss.scene),
                     "depth_l1": float(loss.depth), "depth_half_l1": float(loss.depth_half)}
         with autocast(self.precision, self.device):
-            out = net.network(batch["image"], batch["K"])
+            scene_coords, prox, depth, cam, weights = model(2, batch["image"], batch["K"])
+        out = NetworkOutput(scene_coords, prox, prox.new_empty(0), depth, cam, weights)
         if self.precision != "float32":
             out = out.float()
         sol = align(out, solver=self.stage2_solver, inside=batch["inside8"])
@@ -457,8 +590,10 @@ class Trainer:
         ploss = pose_loss(R, t, ok, batch["pose"])
         row = {"loss": float(ploss.total.detach()), "rotation_l1": float(ploss.rotation),
                "translation_l1": float(ploss.translation), "failed": float((~ok).sum())}
-        if bool(ok.any()):
+        # Every rank steps or none does (DDP's gradient averaging needs all of them).
+        if all_sum(self.world, [float(ok.sum())], self.device)[0] > 0:
             self._update(net, opt, ploss.total)
+        if bool(ok.any()):
             with torch.no_grad():
                 gt = batch["pose"].to(R.dtype)
                 pos = (t[ok] - gt[ok, :3, 3]).norm(dim=-1).mean()
