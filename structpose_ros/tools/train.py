@@ -7,6 +7,7 @@ Examples::
     structpose train scenes/kitchen runs/kitchen --resume
     structpose train scenes/kitchen runs/ablation --profile cpu --mask-loss
     structpose train --write-profiles config/train_profiles.yaml
+    structpose train scenes/kitchen runs/kitchen --profile paper --device cuda --nproc 4
 
 ``SCENE_OR_BAG`` is a 7-Scenes-layout scene folder (``--split`` sequences, default train),
 an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources`). With
@@ -14,7 +15,8 @@ an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources
 of training, and afterwards the pose solver and its settings are chosen on them and stored
 in model.pt (:mod:`structpose_ros.evaluation.solver_sweep`).
 Configuration: ``--profile`` (paper, cpu, demo), then ``--config FILE.yaml``, then one flag
-per field (``structpose train --help`` lists them with their defaults).
+per field (``structpose train --help`` lists them with their defaults). Under torchrun (or
+with ``--nproc``) every rank runs this command; see :mod:`structpose_ros.training.distributed`.
 """
 
 from __future__ import annotations

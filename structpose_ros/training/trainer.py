@@ -14,6 +14,10 @@ config; the newest ``keep_checkpoints`` are kept), ``geometry.pt`` (the network 
 checkpoint; without a time budget the result is bit-identical to an uninterrupted run on the
 same machine and device. Resuming from the checkpoint that completed stage 1 may change the
 pose stage's settings (:data:`STAGE2_FIELDS`): one geometry stage, several pose stages.
+
+Data-parallel (:mod:`structpose_ros.training.distributed`): each rank steps on its share of
+every global batch under DistributedDataParallel; rank 0 logs, writes and decides the
+budget's stop, and resumes every rank from its checkpoint.
 """
 
 from __future__ import annotations
