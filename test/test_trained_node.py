@@ -3,7 +3,7 @@
 The model comes from ``STRUCTPOSE_TRAINED_RUN`` (a ``structpose demo --out`` folder: it holds
 ``train/model.pt`` and ``bags/room_seq-0{1..4}.mcap``, seq-03 and seq-04 held out from
 training) or, without it, from a short run made here: a small synthetic scene, its bags and
-``structpose train --profile demo`` (12 + 4 epochs, about 13 minutes on 2 cores).
+``structpose train --profile demo`` (12 + 4 epochs, about 16 minutes on 2 cores).
 """
 
 import os

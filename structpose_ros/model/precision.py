@@ -62,11 +62,11 @@ def cpu_model_name(cpuinfo: str | Path = "/proc/cpuinfo") -> str:
 
 
 def resolve_precision(name: str, device: torch.device, flags: set[str] | None = None,
-                      int8_checked: bool = False) -> tuple[str, str]:
+                      int8_checked: bool | None = None) -> tuple[str, str]:
     """(precision to run, why) for ``name`` on ``device``; PrecisionError when impossible.
 
-    ``int8_checked``: the checkpoint's int8 calibration passed its agreement check (only
-    ``auto`` reads it).
+    ``int8_checked``: whether the checkpoint's int8 calibration passed its agreement check;
+    None where int8 is no candidate (training). Only ``auto`` reads it.
     """
     if name not in PRECISIONS:
         raise PrecisionError(f"precision must be one of {list(PRECISIONS)}, got {name!r}")
@@ -95,8 +95,8 @@ def resolve_precision(name: str, device: torch.device, flags: set[str] | None = 
         return "int8", (f"auto: the CPU has {INT8_FLAG} but none of {', '.join(BF16_FLAGS)}, "
                         "and the checkpoint's int8 calibration passed its agreement check")
     return "float32", (f"auto: the CPU has none of {', '.join(BF16_FLAGS)}"
-                       + ("" if int8_checked else
-                          "; the checkpoint has no int8 calibration that passed its check"))
+                       + ("; the checkpoint has no int8 calibration that passed its check"
+                          if int8_checked is False and INT8_FLAG in flags else ""))
 
 
 def autocast(precision: str, device: torch.device) -> Any:

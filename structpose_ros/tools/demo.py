@@ -15,7 +15,7 @@
    / frames played), ``structpose evaluate`` for plots, and where everything is.
 
 Each step prints its progress; the commands are printed so that any step can be rerun by
-hand. About 16 minutes on 2 CPU cores, 13 of them training (the ``demo`` profile's recipe:
+hand. About 19 minutes on 2 CPU cores, 16 of them training (the ``demo`` profile's recipe:
 12 + 4 epochs, the same model on any host; ``--stage1-budget-s`` / ``--stage2-budget-s`` cap
 the stages in wall-clock seconds instead). Exit status 0 when the
 node posed frames and its poses equal the offline ones, 1 otherwise.
@@ -53,7 +53,7 @@ RECORD_TOPICS: dict[str, str | None] = {
 }
 IMAGE_TOPIC, INFO_TOPIC = tp.IMAGE_TOPIC, tp.CAMERA_INFO_TOPIC
 #: Training wall-clock caps (s); 0: none, the profile's epochs decide (demo: 12 + 4, with
-#: which the whole demo takes ~16 minutes on 2 cores).
+#: which the whole demo takes ~19 minutes on 2 cores).
 STAGE1_BUDGET_S, STAGE2_BUDGET_S = 0.0, 0.0
 
 

@@ -155,6 +155,8 @@ def _train(args: argparse.Namespace, world: World) -> int:
             config = config_from_args(args)
         device = distributed.rank_device(world, select_device(args.device, log=say))
         distributed.init(world, device, args.dist_timeout_s)
+        # Rank 0's configuration for all (on other machines OUT_DIR/config.yaml is not there).
+        config = distributed.broadcast_object(world, config)
         if world.active:
             say(f"data-parallel: {world.size} ranks ({'NCCL' if device.type == 'cuda' else 'gloo'}"
                 f"), global batch {config.batch_size} ({config.batch_size // world.size} per "
