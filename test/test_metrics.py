@@ -116,3 +116,20 @@ def test_border_rings_count_cells_from_the_edge():
     assert [r["gt_endpoint_error_median_m"] for r in rows] == [0, 1, 2, 3, 4]
     assert sum(r["cells"] for r in rows) == pytest.approx(1.0)
     assert rows[0]["cells"] == pytest.approx((2 * 20 + 2 * 13) / 300)
+
+
+def test_pose_agreement_measures_the_move_and_the_error_change_over_frames_both_posed():
+    from structpose_ros.evaluation.metrics import pose_agreement
+
+    gt = np.stack([np.eye(4)] * 3)
+    reference = gt.copy()
+    reference[:, 0, 3] = 0.10                     # 10 cm off the ground truth
+    poses = reference.copy()
+    poses[:, 0, 3] += [0.01, 0.02, 0.03]          # a further 1-3 cm
+    poses[2] = np.nan                             # the third frame unposed
+    a = pose_agreement(poses, reference, gt)
+    assert (a.frames, a.unposed_frames) == (2, 1)
+    assert a.median_position_m == pytest.approx(0.015) and a.max_position_m == pytest.approx(0.02)
+    assert a.reference_median_error[0] == pytest.approx(0.10)
+    assert a.median_position_error_change == pytest.approx(0.15)
+    assert a.max_rotation_deg == pytest.approx(0.0, abs=1e-6)

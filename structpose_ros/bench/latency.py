@@ -201,6 +201,7 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
     import numpy as np
 
     from structpose_ros.core.geometry import pose_errors
+    from structpose_ros.evaluation.metrics import pose_agreement
     from structpose_ros.model.quantize import QuantisationError
     from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.training.sources import FrameSource, SourceConfig
@@ -225,15 +226,15 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
              f"  float32: {results['float32'][1]:.1f} ms per predict, median error "
              f"{np.median(ref_err[0]):.4f} m / {np.median(ref_err[1]):.3f} deg"]
     for p in (p for p in precisions if p in results):
-        stacked = np.stack(results[p][0])
-        dt, dr = pose_errors(stacked, ref)
-        err = pose_errors(stacked, gt)
+        a = pose_agreement(np.stack(results[p][0]), ref, gt)
         lines.append(
             f"  {p}: {results[p][1]:.1f} ms per predict "
             f"({results['float32'][1] / results[p][1]:.2f}x); "
-            f"difference from float32 median {np.median(dt) * 1e3:.1f} mm / "
-            f"{np.median(dr):.3f} deg, max {dt.max() * 1e3:.1f} mm / {dr.max():.3f} deg; "
-            f"median error {np.median(err[0]):.4f} m / {np.median(err[1]):.3f} deg "
-            f"({(np.median(err[0]) / np.median(ref_err[0]) - 1) * 100:+.1f} % / "
-            f"{(np.median(err[1]) / np.median(ref_err[1]) - 1) * 100:+.1f} %)")
+            f"difference from float32 median {a.median_position_m * 1e3:.1f} mm / "
+            f"{a.median_rotation_deg:.3f} deg, max {a.max_position_m * 1e3:.1f} mm / "
+            f"{a.max_rotation_deg:.3f} deg; median error {a.median_error[0]:.4f} m / "
+            f"{a.median_error[1]:.3f} deg ({a.median_position_error_change * 100:+.1f} % / "
+            f"{a.median_rotation_error_change * 100:+.1f} %)"
+            + (f"; {a.unposed_frames} frame(s) unposed in one of them" if a.unposed_frames
+               else ""))
     return "\n".join(lines + lines_skipped)

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from structpose_ros.core.geometry import pose_errors
+
 #: Depth-accuracy thresholds in metres: 0.5^3, 0.5^2, 0.5.
 DEPTH_THRESHOLDS_M = (0.125, 0.25, 0.5)
 #: Pose-accuracy thresholds (metres, degrees).
@@ -214,3 +216,42 @@ def cumulative_curve(errors: np.ndarray, limit: float, points: int = 200
     if e.size == 0:
         return x, np.zeros_like(x)
     return x, np.searchsorted(np.sort(e), x, side="right") / e.size
+
+
+@dataclass
+class PoseAgreement:
+    """How far poses moved from reference poses of the same frames (e.g. int8 vs float32).
+
+    Over the frames both posed; errors are medians against the ground truth, the changes
+    relative (0.05 = 5 % larger than the reference's).
+    """
+
+    frames: int
+    unposed_frames: int
+    median_position_m: float
+    max_position_m: float
+    median_rotation_deg: float
+    max_rotation_deg: float
+    reference_median_error: tuple[float, float]   # metres, degrees
+    median_error: tuple[float, float]
+    median_position_error_change: float
+    median_rotation_error_change: float
+
+
+def pose_agreement(poses: np.ndarray, reference: np.ndarray, gt: np.ndarray) -> PoseAgreement:
+    """:class:`PoseAgreement` of (N, 4, 4) camera-to-world ``poses`` with ``reference``.
+
+    A frame with a NaN pose in either set counts in ``unposed_frames`` only.
+    """
+    ok = np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(reference).all(axis=(1, 2))
+    if not ok.any():
+        nan = float("nan")
+        return PoseAgreement(0, int(len(ok)), nan, nan, nan, nan, (nan, nan), (nan, nan), nan,
+                             nan)
+    dt, dr = pose_errors(poses[ok], reference[ok])
+    ref = tuple(float(np.median(e)) for e in pose_errors(reference[ok], gt[ok]))
+    low = tuple(float(np.median(e)) for e in pose_errors(poses[ok], gt[ok]))
+    change = [a / max(b, 1e-12) - 1.0 for a, b in zip(low, ref)]
+    return PoseAgreement(int(ok.sum()), int((~ok).sum()), float(np.median(dt)),
+                         float(dt.max()), float(np.median(dr)), float(dr.max()),
+                         (ref[0], ref[1]), (low[0], low[1]), change[0], change[1])

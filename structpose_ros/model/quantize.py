@@ -114,6 +114,11 @@ def calibrate(net: StructPoseNet, images: Iterable[torch.Tensor]) -> dict[str, A
             "input_size": list(net.config.input_size), "observers": observers}
 
 
+def passed_check(calibration: Any) -> bool:
+    """Whether a stored calibration's agreement check with float32 passed."""
+    return isinstance(calibration, dict) and bool((calibration.get("check") or {}).get("passed"))
+
+
 class QuantisedMaps:
     """The int8 image part of ``net`` built from a stored calibration (CPU only)."""
 
@@ -148,4 +153,4 @@ class QuantisedMaps:
 
 
 __all__ = ["CALIBRATION_FRAMES", "CHECKPOINT_KEY", "FLOAT_MODULES", "QuantisationError",
-           "QuantisedMaps", "calibrate"]
+           "QuantisedMaps", "calibrate", "passed_check"]

@@ -126,9 +126,8 @@ class Relocalizer:
         self.solver = resolve_solver(solver, self.checkpoint)
         self.device = select_device(device, log)
         calibration = self.checkpoint.extra.get(quantize.CHECKPOINT_KEY)
-        checked = isinstance(calibration, dict) and bool(
-            (calibration.get("check") or {}).get("passed"))
-        self.precision, why = resolve_precision(precision, self.device, int8_checked=checked)
+        self.precision, why = resolve_precision(precision, self.device,
+                                                int8_checked=quantize.passed_check(calibration))
         if precision != "float32":
             (log or _LOG.info)(f"structpose_ros: network precision {self.precision} ({why})")
         self.net: StructPoseNet = self.checkpoint.build_network().to(self.device)

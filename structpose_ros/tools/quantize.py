@@ -52,27 +52,22 @@ def _frames(path: Path, args: argparse.Namespace, holdout: str, limit: int) -> l
 
 
 def check(relocalizer: Any, int8: Any, frames: list[Any]) -> dict[str, Any]:
-    """Agreement of ``int8`` with ``relocalizer`` (float32) on posed ``frames``."""
-    from structpose_ros.core.geometry import pose_errors
+    """Agreement of ``int8`` with ``relocalizer`` (float32) on posed ``frames``, and the verdict."""
+    from dataclasses import asdict
+
+    from structpose_ros.evaluation.metrics import pose_agreement
     from structpose_ros.model.precision import INT8_TOLERANCE
 
     ref = np.stack([relocalizer.predict(f.rgb, f.K).pose_cam_to_world for f in frames])
     low = np.stack([int8.predict(f.rgb, f.K).pose_cam_to_world for f in frames])
-    gt = np.stack([f.pose_cam_to_world for f in frames])
-    ok = np.isfinite(ref).all(axis=(1, 2)) & np.isfinite(low).all(axis=(1, 2))
-    dt, dr = pose_errors(low[ok], ref[ok])
-    e_ref, e_low = pose_errors(ref[ok], gt[ok]), pose_errors(low[ok], gt[ok])
-    change = [float(np.median(a) / max(float(np.median(b)), 1e-12) - 1.0)
-              for a, b in zip(e_low, e_ref)]
-    result = {"frames": int(ok.sum()), "unposed_frames": int((~ok).sum()),
-              "median_position_m": float(np.median(dt)), "max_position_m": float(dt.max()),
-              "median_rotation_deg": float(np.median(dr)), "max_rotation_deg": float(dr.max()),
-              "median_position_error_change": change[0],
-              "median_rotation_error_change": change[1]}
+    agreement = pose_agreement(low, ref, np.stack([f.pose_cam_to_world for f in frames]))
+    result = asdict(agreement)
     result["passed"] = bool(
-        ok.all() and result["max_position_m"] <= INT8_TOLERANCE["max_position_m"]
-        and result["max_rotation_deg"] <= INT8_TOLERANCE["max_rotation_deg"]
-        and max(abs(c) for c in change) <= INT8_TOLERANCE["median_change"])
+        agreement.frames > 0 and agreement.unposed_frames == 0
+        and agreement.max_position_m <= INT8_TOLERANCE["max_position_m"]
+        and agreement.max_rotation_deg <= INT8_TOLERANCE["max_rotation_deg"]
+        and max(abs(agreement.median_position_error_change),
+                abs(agreement.median_rotation_error_change)) <= INT8_TOLERANCE["median_change"])
     return result
 
 
