@@ -39,8 +39,10 @@
     # paper); robust = Kabsch then Cauchy re-weighted steps (structpose_ros.model.solver). The
     # covariance factors are the checkpoint's for that solver. (read-only)
     solver: ''
-    # Frames whose quality (in [0, 1], mean weight x exp(-weighted RMS residual / 0.1 m)) lies
-    # below this publish no pose; they are counted as low_quality.
+    # Frames whose quality lies below this publish no pose; they are counted as low_quality.
+    # Quality is the checkpoint's calibrated confidence where it has one (the probability that
+    # the pose lies within 10 cm / 10 deg of the truth), else the figure mean weight x
+    # exp(-weighted RMS residual / 0.1 m); both in [0, 1].
     min_quality: 0.1
     # Calibration factor k_pos of the position block of the published covariance, k_pos * S (see
     # structpose_ros.core.covariance). 0: the checkpoint's fitted value (extra.covariance_scale,

@@ -25,7 +25,7 @@ paper:
   stage2_lr_other: 1.0e-06
   stage2_schedule: constant
   stage2_time_budget_s: 0.0
-  solver: kabsch
+  solver: robust
   solver_iterations: 3
   solver_scale_m: 0.05
   solver_depth_prior: .inf
@@ -40,6 +40,13 @@ paper:
   shift_stage2: true
   rotate_probability: 0.5
   rotate_max_deg: 0.0
+  novel_view_probability: 0.0
+  novel_view_probability_stage2: 0.0
+  novel_view_shift_m: 0.3
+  novel_view_height_m: 0.1
+  novel_view_yaw_deg: 25.0
+  novel_view_pitch_deg: 10.0
+  novel_view_roll_deg: 5.0
   keep_checkpoints: 2
   save_geometry_model: false
   model_storage: float16
@@ -67,7 +74,7 @@ cpu:
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
-  solver: kabsch
+  solver: robust
   solver_iterations: 3
   solver_scale_m: 0.05
   solver_depth_prior: .inf
@@ -82,6 +89,13 @@ cpu:
   shift_stage2: true
   rotate_probability: 0.5
   rotate_max_deg: 0.0
+  novel_view_probability: 0.0
+  novel_view_probability_stage2: 0.0
+  novel_view_shift_m: 0.3
+  novel_view_height_m: 0.1
+  novel_view_yaw_deg: 25.0
+  novel_view_pitch_deg: 10.0
+  novel_view_roll_deg: 5.0
   keep_checkpoints: 2
   save_geometry_model: false
   model_storage: float16
@@ -109,7 +123,7 @@ demo:
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
-  solver: kabsch
+  solver: robust
   solver_iterations: 3
   solver_scale_m: 0.05
   solver_depth_prior: .inf
@@ -124,6 +138,13 @@ demo:
   shift_stage2: true
   rotate_probability: 0.5
   rotate_max_deg: 0.0
+  novel_view_probability: 0.0
+  novel_view_probability_stage2: 0.0
+  novel_view_shift_m: 0.3
+  novel_view_height_m: 0.1
+  novel_view_yaw_deg: 25.0
+  novel_view_pitch_deg: 10.0
+  novel_view_roll_deg: 5.0
   keep_checkpoints: 2
   save_geometry_model: false
   model_storage: float16

@@ -117,7 +117,8 @@ def test_relocalizer_runs_the_checkpoint_solver_unless_told_otherwise(tiny_check
     from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from structpose_ros.model.relocalizer import Relocalizer
 
-    assert Relocalizer(tiny_checkpoint, "cpu").solver == KABSCH   # stores none: kabsch
+    # Stores none: the robust default (model.config.DEFAULT_SOLVER).
+    assert Relocalizer(tiny_checkpoint, "cpu").solver == SolverConfig("robust")
     ckpt = load_checkpoint(tiny_checkpoint)
     stored = SolverConfig("robust", iterations=4, scale_m=0.08)
     path = save_checkpoint(tmp_path / "robust.pt", ckpt.build_network(), ckpt.camera,

@@ -362,7 +362,10 @@ def test_train_with_holdout_but_no_held_out_frames_warns_and_keeps_the_solver(tm
                  "--holdout", "exclude"]) == 0
     err = capsys.readouterr().err
     assert "warning: the pose solver was not chosen (no validation frames with a pose" in err
-    assert load_checkpoint(out / "model.pt").extra["solver"]["name"] == "kabsch"
+    assert "warning: no calibrated confidence was fitted" in err
+    extra = load_checkpoint(out / "model.pt").extra
+    assert extra["solver"]["name"] == "robust"       # the configured default, kept
+    assert "confidence" not in extra
 
 
 def test_bfloat16_training_runs_both_stages_and_lowers_the_loss_like_float32(scene, tmp_path):

@@ -58,6 +58,10 @@ MIN_GAP = (0.05, 3.0)
 GEOMETRY_SHARE = 0.75
 #: Epoch cap of each structpose stage: high enough that the time budget always ends it.
 BUDGET_EPOCHS = 10_000
+#: The full run's median position error on the near-path validation frames before novel
+#: views and the calibrated confidence (commit 41d2e7f, README "Accuracy"): no change may
+#: lose more than 5 % on them.
+NEAR_PATH_REFERENCE_M = 0.110
 
 
 @dataclass(frozen=True)
@@ -282,9 +286,10 @@ def refusal_cut(summary: dict[str, Any], share: float = 0.2) -> tuple[float, flo
     return base - row["p90_position_m"], base - fa["oracle_p90_position_m"][str(share)]
 
 
-def _claims(test: dict[str, dict[str, Any]]) -> dict[str, bool]:
-    """The benchmark's claims on the test frames, PASS (True) or FAIL."""
-    sp, un, pnp = test["structpose"], test["uniform"], test["pnp"]
+def _claims(summaries: dict[str, dict[str, dict[str, Any]]]) -> dict[str, bool]:
+    """The benchmark's claims, PASS (True) or FAIL (test frames unless a set is named)."""
+    test = summaries["test"]
+    sp, pnp = test["structpose"], test["pnp"]
     checks: dict[str, bool] = {}
     pn = test.get("posenet")
     if pn is not None:
@@ -292,27 +297,46 @@ def _claims(test: dict[str, dict[str, Any]]) -> dict[str, bool]:
             sp["median_position_m"] <= 0.5 * pn["median_position_m"])
         checks["structpose median rotation <= 1/2 PoseNet's"] = (
             sp["median_rotation_deg"] <= 0.5 * pn["median_rotation_deg"])
+    checks["median position <= 0.07 m and rotation <= 2.0 deg"] = (
+        sp["median_position_m"] <= 0.07 and sp["median_rotation_deg"] <= 2.0)
+    checks["structpose within 5 cm / 5 deg >= 20%"] = sp["within_5cm_5deg"] >= 0.20
     checks["structpose within 5 cm / 5 deg >= PnP-RANSAC's"] = (
         sp["within_5cm_5deg"] >= pnp["within_5cm_5deg"])
     checks["structpose within 10 cm / 10 deg >= PnP-RANSAC's"] = (
         sp["within_10cm_10deg"] >= pnp["within_10cm_10deg"])
-    checks["structpose within 5 cm / 5 deg >= 10%"] = sp["within_5cm_5deg"] >= 0.10
-    checks["learned weights beat uniform (median position)"] = (
-        sp["median_position_m"] < un["median_position_m"])
-    checks["learned weights beat uniform (median rotation)"] = (
-        sp["median_rotation_deg"] < un["median_rotation_deg"])
-    if "failure_awareness" in sp:
-        cut, oracle = refusal_cut(sp)
-        checks[f"refusing the worst 20% by quality cuts p90 by {cut:.3f} m >= 70% of the "
-               f"oracle's {oracle:.3f} m"] = oracle > 0 and cut >= 0.7 * oracle
-    cov = sp.get("covariance")
-    if cov and "position" in cov:
-        # The calibrated covariance a deployment publishes after 'structpose calibrate' on
-        # held-out frames; the checkpoint here is uncalibrated (built-in factors), whose
-        # coverage is printed below it.
-        share = cov["position"]["held_out_coverage_95"]
-        checks["calibrated covariance: 80-99% of position errors inside its 95% ellipsoid"] = (
-            0.80 <= share <= 0.99)
+    for name in ("test", "val-far"):
+        s = summaries[name]
+        checks[f"{name}: median position ahead of PnP-RANSAC on the same coordinates"] = (
+            s["structpose"]["median_position_m"] < s["pnp"]["median_position_m"])
+    near = summaries["val-near"]["structpose"]["median_position_m"]
+    checks[f"val-near: median position {near:.3f} m within 5% of the reference "
+           f"{NEAR_PATH_REFERENCE_M:.3f} m"] = near <= 1.05 * NEAR_PATH_REFERENCE_M
+    for name, s in summaries.items():
+        checks[f"{name}: learned weights beat uniform (median position and rotation)"] = (
+            s["structpose"]["median_position_m"] < s["uniform"]["median_position_m"]
+            and s["structpose"]["median_rotation_deg"] < s["uniform"]["median_rotation_deg"])
+    for name in ("test", "val-far"):
+        s = summaries[name]["structpose"]
+        if "failure_awareness" in s:
+            cut, oracle = refusal_cut(s)
+            checks[f"{name}: refusing the worst 20% by quality cuts p90 by {cut:.3f} m >= "
+                   f"70% of the oracle's {oracle:.3f} m"] = oracle > 0 and cut >= 0.7 * oracle
+        rel = s.get("reliability")
+        if rel:
+            checks[f"{name}: confidence's expected calibration error {rel['ece']:.3f} <= 0.10"] \
+                = rel["ece"] <= 0.10
+    pub = summaries["val-near"]["structpose"].get("published")
+    if pub:
+        checks[f"val-near: the default min_quality publishes {pub['share']:.0%} >= 80% (their "
+               f"p90 position error {pub['p90_position_m']:.3f} m)"] = pub["share"] >= 0.80
+    for name in ("test", "val-far"):
+        cov = summaries[name]["structpose"].get("covariance")
+        if cov and "position" in cov:
+            # The published covariance (the checkpoint's factors, else the built-in ones).
+            pos, rot = cov["position"]["coverage_95"], cov["rotation"]["coverage_95"]
+            checks[f"{name}: published covariance's 95% ellipsoid holds {pos:.0%} of the "
+                   f"position and {rot:.0%} of the rotation errors (80-99%)"] = (
+                0.80 <= pos <= 0.99 and 0.80 <= rot <= 0.99)
     return checks
 
 
@@ -330,6 +354,25 @@ def _select_solver(args: AccuracyOptions, scene: Path, trained: _Trained, dev: s
     return ["solver chosen on the validation frames (median errors; score: mean ratio to "
             "Kabsch over both sets and both errors):", *table,
             f"  chosen and stored in model.pt: {chosen.describe()}"]
+
+
+def _fit_confidence(args: AccuracyOptions, scene: Path, trained: _Trained, dev: str
+                    ) -> list[str]:
+    """Fit the calibrated confidence and store it in model.pt.
+
+    On the near-path blocks and novel views of the training frames: never the test or far
+    validation frames.
+    """
+    from structpose_ros.evaluation.confidence import fit_and_store
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    held = FrameSource(scene, SourceConfig(split="train", holdout="only"))
+    training = FrameSource(scene, SourceConfig(split="train", holdout="exclude"))
+    try:
+        return fit_and_store(trained.result.model_path, held, training, dev,
+                             progress=args.progress)
+    except ValueError as err:
+        return [f"confidence: not fitted ({err}); quality is the uncalibrated figure"]
 
 
 def run(args: AccuracyOptions) -> int:
@@ -364,8 +407,9 @@ def run(args: AccuracyOptions) -> int:
         return 1
     trained = _train(args, info.root, budget_s, device)
     sweep_lines = _select_solver(args, info.root, trained, str(device))
+    sweep_lines += ["", *_fit_confidence(args, info.root, trained, str(device))]
     rows, summaries = _evaluate_all(args, info.root, trained, str(device))
-    checks = _claims(summaries["test"])
+    checks = _claims(summaries)
     cpu = profile("cpu").to_dict()
     changed = {k: v for k, v in trained.config.to_dict().items()
                if k not in ("stage1_epochs", "stage2_epochs", "seed", "save_geometry_model",
@@ -377,7 +421,7 @@ def run(args: AccuracyOptions) -> int:
              f"stage, device {device}"]
     for set_name, set_rows in rows.items():
         lines += ["", f"{set_name} frames:", _table(set_rows)]
-    lines += ["", *sweep_lines, "", "claims (test frames):"]
+    lines += ["", *sweep_lines, "", "claims (test frames unless named):"]
     lines += [f"  [{'PASS' if ok else 'FAIL'}] {name}" for name, ok in checks.items()]
     cov = summaries["test"]["structpose"].get("covariance")
     if cov:

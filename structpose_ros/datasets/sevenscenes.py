@@ -1,6 +1,7 @@
 """Reader for one scene folder in the Microsoft 7-Scenes layout.
 
-Layout: ``<root>/seq-XX/frame-NNNNNN.color.png`` (8-bit RGB), ``.depth.png`` (16-bit,
+Layout: ``<root>/seq-XX/frame-NNNNNN.color.png`` (8-bit RGB; ``.color.jpg`` is read too, as
+some redistributions of 7-Scenes store it), ``.depth.png`` (16-bit,
 millimetres, 0 or 65535 invalid), ``.pose.txt`` (4x4 camera-to-world, OpenCV camera axes,
 metres), ``TrainSplit.txt`` / ``TestSplit.txt`` listing ``sequenceN`` lines, and an optional
 ``scene.yaml`` (written by ``structpose make-scene``) holding :class:`SceneConfig` fields.
@@ -37,7 +38,7 @@ SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt",
 SPLITS = ("train", "test", "validation", "all")
 SCENE_YAML = "scene.yaml"
 INVALID_DEPTH_MM = (0, 65535)
-_FRAME_RE = re.compile(r"^frame-(\d+)\.color\.png$")
+_FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg)$")
 _SPLIT_RE = re.compile(r"^(?:sequence|seq-?)\s*(\d+)$", re.IGNORECASE)
 
 
@@ -340,6 +341,7 @@ class SevenScenesScene:
         self.sequences = self._split_sequences(split)
         self.frames: list[tuple[str, int]] = []
         self._stems: list[Path] = []
+        self._colour_suffix: list[str] = []
         for seq in self.sequences:
             self._index_sequence(seq)
 
@@ -363,16 +365,21 @@ class SevenScenesScene:
         if not folder.is_dir():
             raise DatasetError(f"{folder}: sequence folder listed in the split is missing")
         names = set(p.name for p in folder.iterdir())
-        found = sorted((int(m.group(1)), m.group(1)) for m in map(_FRAME_RE.match, names) if m)
+        matches = [m for m in map(_FRAME_RE.match, names) if m]
+        found = sorted((int(m.group(1)), m.group(1), m.group(2)) for m in matches)
         if not found:
-            raise DatasetError(f"{folder}: no frame-NNNNNN.color.png files")
+            raise DatasetError(f"{folder}: no frame-NNNNNN.color.png (or .color.jpg) files")
         needed = [".pose.txt"] + ([".depth.png"] if self.config.depth_dir is None else [])
-        for index, digits in found:
+        for (index, digits, ext), after in zip(found, found[1:] + [None]):
+            if after is not None and after[0] == index:
+                raise DatasetError(f"{folder / f'frame-{digits}.color.png'}: the frame is there "
+                                   "as .color.png and as .color.jpg; keep one")
             for suffix in needed:
                 if f"frame-{digits}{suffix}" not in names:
                     raise DatasetError(f"{folder / f'frame-{digits}{suffix}'}: file missing")
             self.frames.append((seq, index))
             self._stems.append(folder / f"frame-{digits}")
+            self._colour_suffix.append(f".color.{ext}")
 
     def __len__(self) -> int:
         """Return the number of frames in the split."""
@@ -417,7 +424,8 @@ class SevenScenesScene:
         i %= len(self)
         cfg = self.config
         stem = self._stems[i]
-        rgb = read_color(f"{stem}.color.png", cfg.image_size)
+        colour_path = f"{stem}{self._colour_suffix[i]}"
+        rgb = read_color(colour_path, cfg.image_size)
         depth = read_depth(self.depth_path(i), cfg.image_size, cfg.depth_scale_m)
         source = "raw" if cfg.depth_dir is None else "external"
         if cfg.registers_depth:
@@ -426,5 +434,5 @@ class SevenScenesScene:
             source = "registered"
         seq, index = self.frames[i]
         return Frame(rgb=rgb, depth_m=depth, pose_cam_to_world=self.pose(i), K=cfg.K_color,
-                     sequence=seq, index=index, color_path=f"{stem}.color.png",
+                     sequence=seq, index=index, color_path=colour_path,
                      depth_source=source)

@@ -79,6 +79,8 @@ class StructposeEstimator:
         self.name = name or ("structpose (uniform weights)" if uniform_weights else
                              "structpose (measured depth)" if measured_depth else "structpose")
         self.input_size = self.reloc.input_size
+        #: The calibrated confidence ``quality`` is (None: the raw figure, or uniform weights).
+        self.confidence = None if uniform_weights else self.reloc.confidence
         self.covariance_scale: CovarianceScale | None = None if uniform_weights else \
             resolve_covariance_scale(0.0, 0.0, self.reloc.checkpoint.extra,
                                      self.reloc.solver.name)[0]

@@ -71,6 +71,7 @@ from structpose_ros.evaluation.plots import (
     ExampleFrame,
     cumulative_error_plot,
     example_grid,
+    reliability_diagram,
 )
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.training import targets as tg
@@ -168,6 +169,18 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
         k: (np.array(e).reshape(-1, 3), np.array(c).reshape(-1, 3, 3))
         for k, (e, c) in cov_frames.items()})
     result.summary = summarise(result, depth_acc, source.describe())
+    quality = np.array([r["quality"] for r in rows], dtype=float)
+    published = (quality >= min_quality) & np.array([r["ok"] for r in rows], bool)
+    result.summary["published"] = {
+        "min_quality": min_quality, "share": float(published.mean()),
+        "p90_position_m": mt.percentile(result.position_errors[published], 90)
+        if published.any() else float("nan")}
+    confidence = getattr(estimator, "confidence", None)
+    if confidence is not None:
+        within = (result.position_errors <= confidence.tolerance_m) & (
+            result.rotation_errors <= confidence.tolerance_deg)
+        result.summary["reliability"] = {**mt.reliability(quality, within),
+                                         "event": confidence.describe()}
     if rings[0]:
         result.summary["border_rings"] = mt.ring_summary(*rings)
     if scale is not None:
@@ -350,6 +363,9 @@ def write_outputs(result: EvaluationResult, out_dir: str | Path, examples: int =
     paths["cumulative"] = cumulative_error_plot(
         {result.name: (result.position_errors, result.rotation_errors)},
         out / "cumulative_errors.png", title=result.name)
+    if result.summary.get("reliability"):
+        paths["reliability"] = reliability_diagram(result.summary["reliability"],
+                                                   out / "reliability.png", title=result.name)
     chosen = select_examples(result, examples)
     if chosen:
         paths["examples"] = example_grid(chosen, out / "examples.png")
@@ -391,6 +407,15 @@ def format_summary(s: dict[str, Any]) -> str:
             lines.append(f"    refuse worst {100 * r['refused']:3.0f} %: {r['kept']:4d} kept, "
                          f"median {r['median_position_m']:.3f} m, p90 "
                          f"{r['p90_position_m']:.3f} m, median {r['median_rotation_deg']:.2f} deg")
+    pub = s.get("published")
+    if pub:
+        lines.append(f"  published           {100 * pub['share']:.1f} % at quality >= "
+                     f"{pub['min_quality']:g}; their p90 position error "
+                     f"{pub['p90_position_m']:.3f} m")
+    rel = s.get("reliability")
+    if rel:
+        lines.append(f"  confidence          {rel['event']}: expected calibration error "
+                     f"{rel['ece']:.3f} over {rel['frames']} frames")
     if s.get("covariance"):
         lines += format_covariance(s["covariance"])
     dg = s.get("diagnostics", {})

@@ -255,3 +255,29 @@ def pose_agreement(poses: np.ndarray, reference: np.ndarray, gt: np.ndarray) -> 
     return PoseAgreement(int(ok.sum()), int((~ok).sum()), float(np.median(dt)),
                          float(dt.max()), float(np.median(dr)), float(dr.max()),
                          (ref[0], ref[1]), (low[0], low[1]), change[0], change[1])
+
+
+#: Reliability diagram bins.
+RELIABILITY_BINS = 10
+
+
+def reliability(prob: np.ndarray, correct: np.ndarray, bins: int = RELIABILITY_BINS
+                ) -> dict[str, Any]:
+    """Predicted probability against observed frequency in ``bins`` equal-width bins.
+
+    Returns per bin its mean prediction, observed frequency and count, and the expected
+    calibration error (the count-weighted mean |frequency - prediction|).
+    """
+    prob, correct = np.asarray(prob, float), np.asarray(correct, bool)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(prob, edges[1:-1]), 0, bins - 1)
+    rows, ece = [], 0.0
+    for b in range(bins):
+        sel = which == b
+        if not sel.any():
+            continue
+        pred, freq = float(prob[sel].mean()), float(correct[sel].mean())
+        rows.append({"bin": [float(edges[b]), float(edges[b + 1])], "predicted": pred,
+                     "observed": freq, "count": int(sel.sum())})
+        ece += sel.sum() * abs(freq - pred)
+    return {"bins": rows, "ece": ece / max(len(prob), 1), "frames": int(len(prob))}

@@ -2,6 +2,8 @@
 
 * :func:`cumulative_error_plot`: the paper's cumulative histograms of position error
   (truncated at 1 m) and rotation error (truncated at 25 degrees), one curve per method.
+* :func:`reliability_diagram`: the calibrated confidence's predicted probability against the
+  observed frequency of poses within its tolerance, per bin, with the frame count per bin.
 * :func:`example_grid`: example frames like the paper's qualitative figures - image,
   predicted depth, scene coordinates (x, y, z as red, green, blue), weights and endpoint error
   |R p_i + T - s_i| clamped at 1 m; brighter means higher in every panel.
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -45,6 +48,32 @@ def cumulative_error_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path
     axes[1].legend(loc="lower right", fontsize=8)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def reliability_diagram(table: dict[str, Any], path: str | Path, title: str = "") -> Path:
+    """Write the reliability diagram of :func:`structpose_ros.evaluation.metrics.reliability`."""
+    path = Path(path)
+    fig, (ax, hist) = plt.subplots(2, 1, figsize=(5, 6), sharex=True,
+                                   gridspec_kw={"height_ratios": [3, 1]})
+    bins = table["bins"]
+    ax.plot([0, 1], [0, 1], color="0.6", linestyle="--", label="calibrated")
+    ax.plot([b["predicted"] for b in bins], [b["observed"] for b in bins], marker="o",
+            label=f"model (ECE {table['ece']:.3f})")
+    ax.set_ylabel("observed frequency within tolerance")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    hist.bar([0.5 * (b["bin"][0] + b["bin"][1]) for b in bins], [b["count"] for b in bins],
+             width=0.09)
+    hist.set_xlabel("predicted probability (quality)")
+    hist.set_ylabel("frames")
+    ax.set_title(title or table.get("event", ""), fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -8,7 +8,7 @@ image at whatever size the camera gives, with that image's own K.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -20,8 +20,28 @@ from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
 from structpose_ros.core.grid import block_median_depth
 from structpose_ros.model import quantize
 from structpose_ros.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from structpose_ros.model.config import KABSCH, SOLVERS, SolverConfig, SolverError
-from structpose_ros.model.network import STRIDE, NetworkOutput, StructPoseNet, align
+from structpose_ros.model.confidence import (
+    CHECKPOINT_KEY as CONFIDENCE_KEY,
+)
+from structpose_ros.model.confidence import (
+    ConfidenceError,
+    ConfidenceModel,
+    confidence_features,
+)
+from structpose_ros.model.config import (
+    DEFAULT_SOLVER,
+    KABSCH,
+    SOLVERS,
+    SolverConfig,
+    SolverError,
+)
+from structpose_ros.model.network import (
+    STRIDE,
+    NetworkOutput,
+    StructPoseNet,
+    align,
+    proximity_to_depth,
+)
 from structpose_ros.model.precision import autocast, resolve_precision
 
 _LOG = logging.getLogger("structpose_ros")
@@ -56,6 +76,12 @@ class Prediction:
     K_input: np.ndarray        #: (3, 3) intrinsics of the resized network input
     network_weights: np.ndarray  #: (h, w) float32 the weighting CNN's weights
     measured_depth_share: float = 0.0  #: share of cells whose depth was measured (RGB-D)
+    #: The figure ``mean(w) exp(-r / 0.1 m)`` (``quality`` itself without a confidence model).
+    quality_raw: float = 0.0
+    #: Whether ``quality`` is the checkpoint's calibrated probability (model.confidence).
+    calibrated: bool = False
+    #: What the confidence model reads (model.confidence.FEATURES); empty when not ``ok``.
+    confidence_features: dict[str, float] = field(default_factory=dict)
 
 
 def select_device(device: str = "auto", log: Callable[[str], None] | None = None
@@ -111,7 +137,8 @@ class Relocalizer:
         log: callable taking one message string (defaults to the ``structpose_ros`` logger).
         solver: the pose solver, or its name (``kabsch``, ``robust``: with the checkpoint's
             settings where it stores robust ones, else the defaults); None or "" = the
-            checkpoint's solver (``kabsch`` for checkpoints that store none).
+            checkpoint's solver (:func:`checkpoint_solver`: chosen on validation, or set
+            in training, else the robust solver).
         precision: the network's arithmetic, ``float32``, ``bfloat16``, ``float16`` (CUDA),
             ``int8`` (CPU, a calibrated checkpoint: :mod:`structpose_ros.model.quantize`) or
             ``auto`` (:mod:`structpose_ros.model.precision`); the solver stays float64.
@@ -141,6 +168,8 @@ class Relocalizer:
             self.net = self.net.to(memory_format=torch.channels_last)
         self.config = self.checkpoint.model_config
         self.camera = self.checkpoint.camera
+        self.confidence = stored_confidence(self.checkpoint, self.solver,
+                                            log or _LOG.info)
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -218,7 +247,10 @@ class Relocalizer:
                 its valid pixels (never an interpolation across holes) in place of the
                 predicted depth; cells without one keep the prediction.
 
-        The quality figure is ``q = mean(w) * exp(-r / 0.10 m)``, where ``mean(w)`` is the
+        ``quality`` is the checkpoint's calibrated confidence where it stores one
+        (:mod:`structpose_ros.model.confidence`: the probability that the pose lies within
+        its tolerance, 10 cm / 10 deg by default), else the figure ``quality_raw``.
+        The figure is ``q = mean(w) * exp(-r / 0.10 m)``, where ``mean(w)`` is the
         mean weight the solver aligned with over all output cells (the share of the image the
         weighting CNN trusts) and ``r = sqrt(sum w_i e_i^2 / sum w_i)`` is the weighted RMS
         of the post-alignment endpoint errors ``e_i = |R p_i + t - s_i|`` (how well the
@@ -242,19 +274,47 @@ class Relocalizer:
         scene = out.scene_coords[0].permute(1, 2, 0).double().cpu().numpy()
         weights = sol.weights[0].reshape(h, w).cpu().numpy()
         err = np.linalg.norm(cam @ pose[:3, :3].T + pose[:3, 3] - scene, axis=-1)
-        quality, rms = 0.0, float("nan")
+        quality_raw, rms = 0.0, float("nan")
+        figures: dict[str, float] = {}
         if ok_b and weights.sum() > 0:
             rms = float(np.sqrt(np.sum(weights * err ** 2) / np.sum(weights)))
-            quality = float(np.clip(weights.mean() * np.exp(-rms / QUALITY_RESIDUAL_SCALE_M),
-                                    0.0, 1.0))
+            quality_raw = float(np.clip(weights.mean() * np.exp(-rms / QUALITY_RESIDUAL_SCALE_M),
+                                        0.0, 1.0))
+            depth16 = proximity_to_depth(out.proximity_half, self.net.mean_depth)
+            figures = confidence_features(
+                sol.cam_pts[0].cpu(), out.scene_coords[0].flatten(1).T.double().cpu(),
+                out.weights[0].flatten().double().cpu(), self.solver, sol.weights[0].cpu(),
+                pose[:3, :3], pose[:3, 3], out.depth[0, 0].float().cpu().numpy(),
+                depth16[0, 0].float().cpu().numpy())
+        quality = quality_raw
+        if self.confidence is not None:
+            quality = self.confidence.probability(figures) if figures else 0.0
         return Prediction(
-            pose_cam_to_world=pose, ok=ok_b, quality=quality,
+            pose_cam_to_world=pose, ok=ok_b, quality=quality, quality_raw=quality_raw,
+            calibrated=self.confidence is not None, confidence_features=figures,
             depth_m=out.depth[0, 0].float().cpu().numpy(),
             scene_coords=scene.astype(np.float32), cam_coords=cam.astype(np.float32),
             weights=weights.astype(np.float32), endpoint_error_m=err.astype(np.float32),
             residual_rms_m=rms, K_output=output_intrinsics(K_input, STRIDE), K_input=K_input,
             network_weights=out.weights[0, 0].float().cpu().numpy(),
             measured_depth_share=0.0 if cells is None else float((cells > 0).mean()))
+
+
+def stored_confidence(checkpoint: Checkpoint, solver: SolverConfig,
+                      log: Callable[[str], None]) -> ConfidenceModel | None:
+    """The checkpoint's confidence model for ``solver``, or None (the raw quality figure)."""
+    stored = checkpoint.extra.get(CONFIDENCE_KEY)
+    if stored is None:
+        return None
+    try:
+        model = ConfidenceModel.from_dict(stored, f"{checkpoint.path}: extra.{CONFIDENCE_KEY}")
+    except ConfidenceError as err:
+        raise CheckpointError(str(err)) from None
+    if model.solver != solver.name:
+        log(f"structpose_ros: the checkpoint's confidence was fitted for the {model.solver} "
+            f"solver, not {solver.name}: quality is the uncalibrated figure")
+        return None
+    return model
 
 
 def _check_rgb(rgb: np.ndarray) -> tuple[int, int]:
@@ -270,16 +330,29 @@ def _check_rgb(rgb: np.ndarray) -> tuple[int, int]:
     return h, w
 
 
+def checkpoint_solver(checkpoint: Checkpoint) -> SolverConfig:
+    """The checkpoint's own solver, else :data:`DEFAULT_SOLVER`.
+
+    Its own: the one chosen on validation frames (``extra.solver_selection``), set in its
+    training configuration (``extra.solver_source``), or any other than plain Kabsch; a
+    Kabsch stored without either mark is the default of older versions, not a choice.
+    """
+    stored = checkpoint.extra.get("solver")
+    if not isinstance(stored, dict):
+        return DEFAULT_SOLVER
+    try:
+        own = SolverConfig.from_dict(stored, f"{checkpoint.path}: extra.solver")
+    except SolverError as err:
+        raise CheckpointError(str(err)) from None
+    chosen = "solver_selection" in checkpoint.extra or "solver_source" in checkpoint.extra
+    return own if chosen or own != KABSCH else DEFAULT_SOLVER
+
+
 def resolve_solver(solver: SolverConfig | str | None, checkpoint: Checkpoint) -> SolverConfig:
     """The solver to run: ``solver`` itself, by name, or the checkpoint's (see Relocalizer)."""
     if isinstance(solver, SolverConfig):
         return solver
-    stored = checkpoint.extra.get("solver")
-    try:
-        own = (SolverConfig.from_dict(stored, f"{checkpoint.path}: extra.solver")
-               if isinstance(stored, dict) else KABSCH)
-    except SolverError as err:
-        raise CheckpointError(str(err)) from None
+    own = checkpoint_solver(checkpoint)
     if not solver or solver == own.name:
         return own
     if solver == "kabsch":
@@ -290,5 +363,5 @@ def resolve_solver(solver: SolverConfig | str | None, checkpoint: Checkpoint) ->
                       f"{solver!r}")
 
 
-__all__ = ["CheckpointError", "InputError", "Prediction", "Relocalizer", "resolve_solver",
-           "select_device"]
+__all__ = ["CheckpointError", "InputError", "Prediction", "Relocalizer", "checkpoint_solver",
+           "resolve_solver", "select_device"]

@@ -79,9 +79,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "weighted Kabsch alignment (the paper); robust = Kabsch then Cauchy re-weighted "
               "steps (structpose_ros.model.solver). The covariance factors are the checkpoint's "
               "for that solver.", read_only=True),
-    ParamSpec("min_quality", DEFAULT_MIN_QUALITY, "Frames whose quality (in [0, 1], "
-              "mean weight x exp(-weighted RMS residual / 0.1 m)) lies below this publish no "
-              "pose; they are counted as low_quality."),
+    ParamSpec("min_quality", DEFAULT_MIN_QUALITY, "Frames whose quality lies below this "
+              "publish no pose; they are counted as low_quality. Quality is the checkpoint's "
+              "calibrated confidence where it has one (the probability that the pose lies "
+              "within 10 cm / 10 deg of the truth), else the figure mean weight x "
+              "exp(-weighted RMS residual / 0.1 m); both in [0, 1]."),
     ParamSpec("position_covariance_scale", 0.0, "Calibration factor k_pos of the position "
               "block of the published covariance, k_pos * S (see "
               "structpose_ros.core.covariance). 0: the checkpoint's fitted value "

@@ -13,7 +13,9 @@ Examples::
 an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources`). With
 ``--holdout exclude`` the near-path validation blocks (frames 10-11 of every 20) are left out
 of training, and afterwards the pose solver and its settings are chosen on them and stored
-in model.pt (:mod:`structpose_ros.evaluation.solver_sweep`).
+in model.pt (:mod:`structpose_ros.evaluation.solver_sweep`), then the calibrated confidence
+is fitted on them and on novel views of the training frames
+(:mod:`structpose_ros.evaluation.confidence`).
 Configuration: ``--profile`` (paper, cpu, demo), then ``--config FILE.yaml``, then one flag
 per field (``structpose train --help`` lists them with their defaults). Under torchrun (or
 with ``--nproc``) every rank runs this command; see :mod:`structpose_ros.training.distributed`.
@@ -79,6 +81,26 @@ def _select_solver(args: argparse.Namespace, model: Path, device: object) -> Non
     print("pose solver chosen on the held-out validation blocks (median errors):")
     print("\n".join(table))
     print(f"stored in {model}: {chosen.describe()}")
+
+
+def _fit_confidence(args: argparse.Namespace, model: Path, device: object) -> None:
+    """Fit the calibrated confidence on the held-out blocks and novel views; store it."""
+    from dataclasses import replace
+
+    from structpose_ros.evaluation.confidence import fit_and_store
+    from structpose_ros.training.sources import FrameSource
+
+    config = source_config_from_args(args)
+    held = FrameSource(args.source, replace(config, holdout="only"))
+    training = FrameSource(args.source, replace(config, holdout="exclude"))
+    try:
+        lines = fit_and_store(model, held, training, str(device), progress=not args.no_progress)
+    except ValueError as err:
+        print(f"structpose train: warning: no calibrated confidence was fitted ({err}); "
+              f"{model} publishes the uncalibrated quality figure", file=sys.stderr)
+        return
+    print("\n".join(lines))
+    print(f"stored in {model}: quality is now that probability")
 
 
 def _without_nproc(argv: list[str]) -> list[str]:
@@ -176,6 +198,7 @@ def _train(args: argparse.Namespace, world: World) -> int:
         result = trainer.run(resume=args.resume)
         if args.holdout == "exclude" and world.main:
             _select_solver(args, result.model_path, device)
+            _fit_confidence(args, result.model_path, device)
     except (tc.ConfigError, SourceError, DatasetError, BagError, TrainingError,
             CheckpointError, ValueError, distributed.DistributedError) as err:
         where = f" ({world.describe()})" if world.active else ""

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from structpose_ros.model.config import PADDING_MODES, SolverConfig
+from structpose_ros.training.novel_views import ViewDistribution
 
 SCHEDULES = ("constant", "step", "cosine")
 STORAGES = ("float16", "float32")
@@ -77,8 +78,10 @@ class TrainConfig:
     stage2_schedule: str = "constant"
     stage2_time_budget_s: float = 0.0
     # -- pose solver (stored in model.pt; structpose_ros/model/solver.py) ----------------
-    #: The run-time solver, ``kabsch`` or ``robust``, chosen on validation frames.
-    solver: str = "kabsch"
+    #: The run-time solver stored in model.pt, ``kabsch`` or ``robust`` (the default:
+    #: model.config.DEFAULT_SOLVER); ``--holdout exclude`` replaces it with the one chosen on
+    #: the validation frames.
+    solver: str = "robust"
     #: ``robust``: re-weighted Kabsch steps, Cauchy scale (metres), per-ray depth prior
     #: weight (inf: no depth step).
     solver_iterations: int = 3
@@ -107,6 +110,19 @@ class TrainConfig:
     #: from the full-resolution depth, training/augment.py).
     rotate_probability: float = 0.5
     rotate_max_deg: float = 0.0
+    #: Novel views (training/novel_views.py): the share of samples in stage 1 and in stage 2
+    #: replaced by the view of a virtual camera displaced from the frame (0 disables), with
+    #: exact targets from the frame's full-resolution depth; cells the frame did not see
+    #: are not trained on.
+    novel_view_probability: float = 0.0
+    novel_view_probability_stage2: float = 0.0
+    #: Their distribution, in the frame's optical frame (uniform in [-x, x]): sideways and
+    #: forward/back shift (m), height change (m), yaw, pitch and roll (deg).
+    novel_view_shift_m: float = 0.3
+    novel_view_height_m: float = 0.1
+    novel_view_yaw_deg: float = 25.0
+    novel_view_pitch_deg: float = 10.0
+    novel_view_roll_deg: float = 5.0
     # -- bookkeeping --------------------------------------------------------------------------
     #: Epoch checkpoints (with optimiser state, for --resume) kept in OUT_DIR/checkpoints
     #: (0: all; each is about 3x model.pt).
@@ -166,6 +182,14 @@ class TrainConfig:
                         "grad_clip_norm", "cosine_floor",
                         "jitter_brightness", "jitter_contrast", "jitter_saturation",
                         "shift_max_px", "keep_checkpoints", "rotate_max_deg")
+        try:
+            self.view_distribution()
+        except ValueError as err:
+            raise ConfigError(f"TrainConfig: {err}") from None
+        for name in ("novel_view_probability", "novel_view_probability_stage2"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"TrainConfig.{name} must be in [0, 1], got "
+                                  f"{getattr(self, name)}")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -184,8 +208,21 @@ class TrainConfig:
 
     @property
     def needs_full_depth(self) -> bool:
-        """Whether the training data must keep full-resolution depth (rotation augmentation)."""
-        return self.rotate_max_deg > 0
+        """Whether the training data must keep full-resolution depth (rotations, novel views)."""
+        return self.rotate_max_deg > 0 or self.novel_views
+
+    @property
+    def novel_views(self) -> bool:
+        """Whether either stage trains on novel views."""
+        return max(self.novel_view_probability, self.novel_view_probability_stage2) > 0
+
+    def view_distribution(self) -> ViewDistribution:
+        """The novel views' distribution these fields describe."""
+        return ViewDistribution(shift_m=self.novel_view_shift_m,
+                                height_m=self.novel_view_height_m,
+                                yaw_deg=self.novel_view_yaw_deg,
+                                pitch_deg=self.novel_view_pitch_deg,
+                                roll_deg=self.novel_view_roll_deg)
 
     def solver_config(self) -> SolverConfig:
         """The run-time pose solver these fields describe."""

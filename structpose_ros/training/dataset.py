@@ -15,7 +15,10 @@ cells, every target moves with the image and stays exact; cells shifted in from 
 image are marked ``inside = False`` and never trained on. With ``rotate_max_deg`` (stage 1),
 a share ``rotate_probability`` of the samples is instead the view of the camera turned about
 its centre (:mod:`structpose_ros.training.augment`), its targets recomputed from the
-full-resolution depth that :class:`TrainingData` then keeps (``keep_depth``).
+full-resolution depth that :class:`TrainingData` then keeps (``keep_depth``). With
+``novel_view_probability`` (stage 1) or ``novel_view_probability_stage2``, a share of the
+samples is the view of a virtual camera displaced from the frame
+(:mod:`structpose_ros.training.novel_views`), synthesized from the kept depth and colour.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from tqdm import tqdm
 
 from structpose_ros.core.geometry import resize_intrinsics, scene_coordinates
 from structpose_ros.training import augment as aug
+from structpose_ros.training import novel_views as nv
 from structpose_ros.training import targets as tg
 from structpose_ros.training.config import TrainConfig
 from structpose_ros.training.sources import FrameSource, SourceError, SourceFrame
@@ -69,6 +73,9 @@ class PreparedFrame:
     #: augmentation; None unless kept (2 bytes a pixel: 0.6 MB at 640x480).
     depth_mm: np.ndarray | None = None
     K_full: np.ndarray | None = None
+    #: With ``depth_mm``: the colour at the novel views' synthesis size (up to twice the
+    #: input size), the source of their colours.
+    rgb_synthesis: np.ndarray | None = None
 
     def full_depth_m(self) -> np.ndarray:
         """The kept full-resolution depth in metres, 0 = invalid."""
@@ -104,7 +111,9 @@ def prepare_frame(frame: SourceFrame, input_size: tuple[int, int], keep_depth: b
         depth8=depth8, scene8=scene8,
         half_phases=tg.half_resolution_phases(frame.depth_m, input_size),
         depth_mm=depth_millimetres(frame.depth_m) if keep_depth else None,
-        K_full=np.asarray(frame.K, dtype=np.float64) if keep_depth else None)
+        K_full=np.asarray(frame.K, dtype=np.float64) if keep_depth else None,
+        rgb_synthesis=resize_rgb(frame.rgb, nv.synthesis_size(input_size, (w0, h0)))
+        if keep_depth else None)
 
 
 @dataclass(frozen=True)
@@ -245,8 +254,12 @@ class GeometryDataset(torch.utils.data.Dataset):
         shift = config.shift_max_px if (stage == 1 or config.shift_stage2) else 0
         self.shifts = np.arange(-shift, shift + 1, 8)
         self.rotate = augment and stage == 1 and config.rotate_max_deg > 0
-        if self.rotate and not data.keep_depth:
-            raise ValueError("rotate_max_deg needs the training data prepared with keep_depth")
+        self.novel_probability = 0.0 if not augment else (
+            config.novel_view_probability if stage == 1 else config.novel_view_probability_stage2)
+        if (self.rotate or self.novel_probability > 0) and not data.keep_depth:
+            raise ValueError("rotate_max_deg and novel views need the training data prepared "
+                             "with keep_depth")
+        self.view_distribution = config.view_distribution()
         w, h = data.input_size
         self.shape8 = (h // 8, w // 8)
         self.shape16 = tg.grid_shape(data.input_size, tg.HALF_STRIDE)
@@ -277,11 +290,18 @@ class GeometryDataset(torch.utils.data.Dataset):
         frame = self.data.prepared(i)
         cfg = self.config
         rng, dx, dy = self.draw(i)
+        novel = self.draw_novel_view(i, frame)
+        rgb = frame.rgb if novel is None else novel.rgb
         if self.augment:
-            img = jitter_colour(frame.rgb, rng, cfg.jitter_brightness, cfg.jitter_contrast,
+            img = jitter_colour(rgb, rng, cfg.jitter_brightness, cfg.jitter_contrast,
                                 cfg.jitter_saturation)
         else:
-            img = frame.rgb.astype(np.float32) / 255.0
+            img = rgb.astype(np.float32) / 255.0
+        if novel is not None:
+            scene8, valid8 = tg.scene_coordinate_targets(novel.depth8, novel.pose, frame.K_input)
+            scene8[~valid8] = 0.0
+            return self._sample(i, img, frame.K_input, novel.pose, novel.depth8, scene8,
+                                novel.inside8, novel.depth16, novel.inside16)
         K = frame.K_input.copy()
         R_aug = self._draw_rotation(rng)
         if R_aug is not None:
@@ -294,6 +314,31 @@ class GeometryDataset(torch.utils.data.Dataset):
         scene8, _ = tg.shift_grid(frame.scene8, dx // 8, dy // 8)
         depth16, inside16 = tg.shift_half_grid(frame.half_phases, self.shape16, dx, dy)
         return self._sample(i, img, K, frame.pose, depth8, scene8, inside8, depth16, inside16)
+
+    def draw_novel_view(self, i: int, frame: PreparedFrame) -> nv.NovelTargets | None:
+        """Sample ``i``'s novel view this epoch (its own random stream), or None."""
+        if self.novel_probability <= 0:
+            return None
+        rng = np.random.default_rng([self.config.seed, self.stage, self.epoch, i, 2])
+        if rng.random() >= self.novel_probability:
+            return None
+        assert frame.K_full is not None and frame.rgb_synthesis is not None
+        return nv.draw_novel_view(rng, self.view_distribution, frame.rgb_synthesis,
+                                  frame.full_depth_m(), frame.K_full, frame.pose,
+                                  self.data.input_size, lambda c: self._mapping_frames(i, c))
+
+    def _mapping_frames(self, i: int, centre: np.ndarray) -> list[nv.MappingFrame]:
+        """Frame ``i``, then the mapping frames nearest ``centre`` (the free-space check)."""
+        frame = self.data.prepared(i)
+        assert frame.K_full is not None
+        out = [nv.MappingFrame(frame.pose, frame.K_full, frame.full_depth_m)]
+        dist = np.linalg.norm(self.data.poses[:, :3, 3] - centre, axis=1)
+        dist[i] = np.inf
+        for j in np.argsort(dist)[:self.view_distribution.neighbours]:
+            other = self.data.prepared(int(j))
+            assert other.K_full is not None
+            out.append(nv.MappingFrame(other.pose, other.K_full, other.full_depth_m))
+        return out
 
     def _draw_rotation(self, rng: np.random.Generator) -> np.ndarray | None:
         """The turn of this sample (drawn after the jitter), or None."""

@@ -73,8 +73,9 @@ RESUMABLE_CHANGES = ("workers", "keep_checkpoints")
 #: Settings that only stage 2 reads: they may also differ when resuming from a complete
 #: stage 1 (trying pose-stage settings on one geometry stage).
 STAGE2_FIELDS = ("stage2_epochs", "stage2_lr_weights", "stage2_lr_other", "stage2_schedule",
-                 "stage2_time_budget_s", "stage2_through_solver", "shift_stage2", "solver",
-                 "solver_iterations", "solver_scale_m", "solver_depth_prior")
+                 "novel_view_probability_stage2", "stage2_time_budget_s",
+                 "stage2_through_solver", "shift_stage2", "solver", "solver_iterations",
+                 "solver_scale_m", "solver_depth_prior")
 
 
 class TrainingError(RuntimeError):
@@ -325,7 +326,8 @@ class Trainer:
         summary = {"stage": stage, "epochs": {str(k): v for k, v in epochs.items()},
                    "config": self.config.to_dict(), "data": self.data.fingerprint,
                    **self._summary()}
-        extra = {"solver": self.solver.to_dict(), "training_summary": summary}
+        extra = {"solver": self.solver.to_dict(), "solver_source": "training config",
+                 "training_summary": summary}
         return save_checkpoint(path, net, self.camera, extra=extra,
                                half=self.config.model_storage == "float16")
 
