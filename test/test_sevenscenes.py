@@ -222,3 +222,21 @@ def test_pose_writer_reproduces_7scenes_text_byte_for_byte(sample: Path, tmp_pat
     src = sample / "seq-01" / "frame-000150.pose.txt"
     write_pose_file(tmp_path / "p.txt", read_pose_file(src, project=False))
     assert (tmp_path / "p.txt").read_bytes() == src.read_bytes()
+
+
+def test_jpeg_colour_frames_are_read_like_png_ones(sample: Path, tmp_path: Path) -> None:
+    scene = _copy_scene(sample, tmp_path, {"seq-01": [150, 151]})
+    stem = scene / "seq-01" / "frame-000151"
+    rgb = cv2.imread(f"{stem}.color.png")
+    assert cv2.imwrite(f"{stem}.color.jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    Path(f"{stem}.color.png").unlink()
+    frames = SevenScenesScene(scene, "train")
+    assert [f for f in frames.frames if f[0] == "seq-01"] == [("seq-01", 150), ("seq-01", 151)]
+    jpeg = frames[1]
+    assert jpeg.color_path.endswith("frame-000151.color.jpg")
+    assert jpeg.rgb.shape == (480, 640, 3)
+    # The JPEG decodes to within a few grey levels of the PNG it was written from, in RGB order.
+    assert np.abs(jpeg.rgb.astype(int) - rgb[..., ::-1].astype(int)).mean() < 4
+    cv2.imwrite(f"{stem}.color.png", rgb)
+    with pytest.raises(DatasetError, match="as .color.png and as .color.jpg"):
+        SevenScenesScene(scene, "train")

@@ -3,10 +3,11 @@
 The model is fitted on views whose true error is known and that the network was not trained
 on as they are: the near-path validation blocks the run held out, and synthesized novel
 views of the training frames (:mod:`structpose_ros.training.novel_views`, drawn with a fixed
-seed from the training distribution widened by :data:`FIT_WIDEN`, so that the far regime a
-lost robot meets is in the fit). The fit is an L2-regularised logistic regression
-(iteratively re-weighted least squares, deterministic) of "within tolerance" on the
-standardised features; :func:`structpose_ros.evaluation.metrics.reliability` judges it.
+seed from the training distribution scaled by :data:`FIT_SCALES`, so that every regime from
+near the path to the far one a lost robot meets is in the fit). The fit is an
+L2-regularised logistic regression (iteratively re-weighted least squares, deterministic) of
+"within tolerance" on the standardised features;
+:func:`structpose_ros.evaluation.metrics.reliability` judges it.
 """
 
 from __future__ import annotations
@@ -35,8 +36,10 @@ from structpose_ros.training import novel_views as nv
 from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource, SourceFrame
 
-#: Novel views for the fit are drawn this many times wider (shift and turns) than training's.
-FIT_WIDEN = 1.5
+#: Each novel view of the fit is drawn from the training distribution with its shifts and
+#: turns scaled by a factor uniform in this range: from next to the frame to beyond where
+#: training reaches, so that the fit sees every regime between near and lost.
+FIT_SCALES = (0.2, 1.5)
 #: L2 penalty of the logistic fit (on standardised features).
 L2 = 1.0
 
@@ -111,11 +114,6 @@ def novel_view_frames(source: FrameSource, input_size: tuple[int, int], count: i
     inpainted), its K the frame's at the input size.
     """
     base = dist or nv.ViewDistribution()
-    widened = dataclasses.replace(
-        base, shift_m=base.shift_m * FIT_WIDEN, height_m=base.height_m * FIT_WIDEN,
-        yaw_deg=min(45.0, base.yaw_deg * FIT_WIDEN),
-        pitch_deg=min(45.0, base.pitch_deg * FIT_WIDEN),
-        roll_deg=min(45.0, base.roll_deg * FIT_WIDEN))
     from structpose_ros.core.geometry import resize_intrinsics
 
     n = len(source)
@@ -125,11 +123,16 @@ def novel_view_frames(source: FrameSource, input_size: tuple[int, int], count: i
         if frame.depth_m is None or frame.pose_cam_to_world is None:
             continue
         rng = np.random.default_rng([seed, 23, k])
+        f = float(rng.uniform(*FIT_SCALES))
+        scaled = dataclasses.replace(
+            base, shift_m=base.shift_m * f, height_m=base.height_m * f,
+            yaw_deg=min(45.0, base.yaw_deg * f), pitch_deg=min(45.0, base.pitch_deg * f),
+            roll_deg=min(45.0, base.roll_deg * f))
         h0, w0 = frame.depth_m.shape
         depth = np.nan_to_num(frame.depth_m, nan=0.0)
         rgb = resize_rgb(frame.rgb, nv.synthesis_size(input_size, (w0, h0)))
         own = [nv.MappingFrame(frame.pose_cam_to_world, frame.K, partial(np.asarray, depth))]
-        view = nv.draw_novel_view(rng, widened, rgb, depth, frame.K, frame.pose_cam_to_world,
+        view = nv.draw_novel_view(rng, scaled, rgb, depth, frame.K, frame.pose_cam_to_world,
                                   input_size, partial(_frames, own))
         if view is None:
             continue

@@ -2,7 +2,9 @@
 
 1. ``structpose make-scene``: a synthetic room, 2 training and 2 test sequences.
 2. ``structpose convert``: one MCAP bag per sequence (rosbag2 layout).
-3. ``structpose train --profile demo`` on the training sequences (12 + 4 epochs).
+3. ``structpose train --profile demo --holdout exclude`` on the training sequences (12 + 4
+   epochs), which chooses the solver and fits the calibrated confidence on the held-out
+   near-path blocks.
 4. ``structpose calibrate --write`` of the covariance scale on the first test sequence
    (held out from training; the frames played below are not used for it).
 5. The ``relocalize`` node in a process of its own, a recorder node here, and
@@ -275,7 +277,7 @@ def run(args: argparse.Namespace) -> int:
         if args.stage2_budget_s > 0:
             budgets += ["--stage2-time-budget-s", str(args.stage2_budget_s)]
         _run(_structpose("train", str(scene), str(run_dir), "--profile", args.profile,
-                         "--split", "train", *budgets))
+                         "--split", "train", "--holdout", "exclude", *budgets))
     _step(4, f"covariance calibration on the held-out {calib_bag.name}")
     cmd = _structpose("calibrate", str(model), str(calib_bag), "--write", "--min-quality",
                       str(args.min_quality))

@@ -25,8 +25,8 @@ frame's own optical frame (x right, y down, z forward): sideways and forward/bac
 ``roll_deg``. A draw is kept only when no mapping frame near it (the frame and its
 ``neighbours`` nearest by position) measured a surface at or in front of the virtual camera
 centre, within ``clearance_m`` (it stays in the free space around the recorded path), and
-the view covers at least ``min_coverage`` of its cells with targets (it looks at mapped
-surfaces); otherwise it is drawn again, up to ``tries`` times.
+the view has targets on at least ``min_coverage`` times the share of cells the frame itself
+has (it looks at mapped surfaces); otherwise it is drawn again, up to ``tries`` times.
 
 Pure numpy and OpenCV; metres and degrees; poses camera-to-world.
 """
@@ -73,8 +73,9 @@ class ViewDistribution:
     roll_deg: float = 5.0
     #: The virtual centre must lie this far in front of the depth a mapping frame measured.
     clearance_m: float = 0.2
-    #: Least share of the view's 1/8 cells with targets for a draw to be kept.
-    min_coverage: float = 0.5
+    #: Least share of the view's 1/8 cells with targets, relative to the frame's own share
+    #: (registered depth rarely covers the whole colour image), for a draw to be kept.
+    min_coverage: float = 0.25
     #: Least share of a cell's synthesis-grid pixels reached for the cell to be trained.
     min_cell_fill: float = 0.6
     #: Draws before the sample falls back to the recorded view.
@@ -329,6 +330,8 @@ def draw_novel_view(rng: np.random.Generator, dist: ViewDistribution, rgb: np.nd
     frame itself first, then its nearest mapping frames by position).
     """
     size = synthesis_size(input_size, (depth_m.shape[1], depth_m.shape[0]))
+    own = float((tg.block_median_depth(np.where(depth_m > 0, depth_m, np.nan), input_size,
+                                       tg.STRIDE) > 0).mean())
     for _ in range(dist.tries):
         virtual = np.asarray(pose, dtype=np.float64) @ draw_displacement(rng, dist)
         centre = virtual[:3, 3]
@@ -336,6 +339,6 @@ def draw_novel_view(rng: np.random.Generator, dist: ViewDistribution, rgb: np.nd
             continue
         view = synthesize(rgb, depth_m, K_depth, pose, virtual, size)
         sample = novel_targets(view, input_size, dist.min_cell_fill)
-        if sample.coverage >= dist.min_coverage:
+        if sample.coverage >= dist.min_coverage * own:
             return sample
     return None
