@@ -88,3 +88,15 @@ def test_checkpoint_format_name_is_stable_across_module_moves():
     from structpose_ros.model.checkpoint import FORMAT
 
     assert FORMAT == "structpose_ros.checkpoint"
+
+
+def test_numpy_values_in_extra_come_back_as_plain_numbers(tiny_checkpoint):
+    import numpy as np
+
+    from structpose_ros.model.checkpoint import load_checkpoint, update_extra
+
+    update_extra(tiny_checkpoint, {"fit": {"ece": np.float64(0.25), "n": np.int64(3),
+                                           "bins": np.arange(3), "pair": (np.float32(1.5), 2)}})
+    fit = load_checkpoint(tiny_checkpoint).extra["fit"]   # weights_only=True: no numpy
+    assert fit == {"ece": 0.25, "n": 3, "bins": [0, 1, 2], "pair": (1.5, 2)}
+    assert type(fit["ece"]) is float and type(fit["n"]) is int

@@ -16,19 +16,23 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from structpose_ros.bag.config import DEFAULT_SOURCE, BagSourceConfig
 from structpose_ros.bag.frames import FrameReport
 from structpose_ros.core.covariance import (
+    CHECKPOINT_KEY,
     DEFAULT_COVARIANCE_SCALE,
     CalibrationResult,
+    CovarianceScale,
     calibrate,
     pose_error_vectors,
 )
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation.replay import Predictor, run_frames
+from structpose_ros.model.checkpoint import load_checkpoint, update_extra
 
 #: The fewest check frames, and the share of them inside the 95% ellipsoid, for which fitted
 #: factors are accepted (both blocks).
@@ -102,3 +106,21 @@ def check_problem(position: CalibrationResult, rotation: CalibrationResult) -> s
            if not lo <= res.check_coverage <= hi]
     return "" if not bad else (f"{', '.join(bad)} of the check frames inside the 95% "
                                f"ellipsoid, outside {lo:.0%}-{hi:.0%}")
+
+
+def write_scale(checkpoint_path: Path, scale: CovarianceScale, solver: str,
+                provenance: dict[str, Any]) -> None:
+    """Store the factors of ``solver`` in the checkpoint's extra (rewritten atomically)."""
+    extra = load_checkpoint(checkpoint_path).extra
+    stored = extra.get(CHECKPOINT_KEY)
+    per_solver = dict(stored) if isinstance(stored, dict) else {}
+    if "position" in per_solver or "rotation" in per_solver:   # the flat, kabsch-only form
+        per_solver = {"kabsch": {k: per_solver[k] for k in ("position", "rotation")
+                                 if k in per_solver}}
+    per_solver[solver] = {"position": float(scale.position), "rotation": float(scale.rotation)}
+    calibrations = extra.get("covariance_calibration")
+    calibrations = dict(calibrations) if isinstance(calibrations, dict) and \
+        "fit_bags" not in calibrations else {}
+    calibrations[solver] = provenance
+    update_extra(checkpoint_path, {CHECKPOINT_KEY: per_solver,
+                                   "covariance_calibration": calibrations})

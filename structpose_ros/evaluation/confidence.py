@@ -7,7 +7,8 @@ seed from the training distribution scaled by :data:`FIT_SCALES`, so that every 
 near the path to the far one a lost robot meets is in the fit). The fit is an
 L2-regularised logistic regression (iteratively re-weighted least squares, deterministic) of
 "within tolerance" on the standardised features;
-:func:`structpose_ros.evaluation.metrics.reliability` judges it.
+:func:`structpose_ros.evaluation.metrics.reliability` judges it. The covariance scales are
+fitted on the same views.
 """
 
 from __future__ import annotations
@@ -22,7 +23,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from structpose_ros.core.covariance import (
+    DEFAULT_COVARIANCE_SCALE,
+    CovarianceScale,
+    fit_covariance_scale,
+    pose_error_vectors,
+)
 from structpose_ros.core.geometry import pose_errors
+from structpose_ros.core.publish import decide
+from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.evaluation.calibration import MIN_CHECK_FRAMES, CalibrationData, write_scale
 from structpose_ros.evaluation.metrics import reliability
 from structpose_ros.model.checkpoint import update_extra
 from structpose_ros.model.confidence import (
@@ -46,12 +56,17 @@ L2 = 1.0
 
 @dataclass
 class ConfidenceSamples:
-    """Per view: its features (N, F in :data:`FEATURES` order), true errors and origin."""
+    """Per view: its features (N, F in :data:`FEATURES` order), true errors and origin.
+
+    ``covariance`` holds, for the views with a covariance (the publish decision's raw
+    blocks), their error vectors and blocks (:class:`~.calibration.CalibrationData`).
+    """
 
     features: np.ndarray
     position_error_m: np.ndarray
     rotation_error_deg: np.ndarray
     origin: list[str]
+    covariance: CalibrationData | None = None
 
     def __len__(self) -> int:
         return len(self.origin)
@@ -70,10 +85,14 @@ class ConfidenceSamples:
     def join(parts: Iterable[ConfidenceSamples]) -> ConfidenceSamples:
         """One set of several."""
         parts = list(parts)
+        covs = [p.covariance for p in parts if p.covariance is not None]
+        joined = CalibrationData(*(np.concatenate([getattr(c, f) for c in covs]) for f in (
+            "position_errors", "position_covs", "rotation_errors", "rotation_covs"))) \
+            if covs else None
         return ConfidenceSamples(np.concatenate([p.features for p in parts]),
                                  np.concatenate([p.position_error_m for p in parts]),
                                  np.concatenate([p.rotation_error_deg for p in parts]),
-                                 [o for p in parts for o in p.origin])
+                                 [o for p in parts for o in p.origin], joined)
 
 
 def collect(reloc: Relocalizer, frames: Iterable[SourceFrame], origin: str,
@@ -84,6 +103,7 @@ def collect(reloc: Relocalizer, frames: Iterable[SourceFrame], origin: str,
     failed features.
     """
     feats, pos, rot = [], [], []
+    cov: tuple[list[np.ndarray], ...] = ([], [], [], [])
     names = list(FEATURES)
     for frame in tqdm(frames, desc=f"confidence {origin}", unit="view", disable=not progress):
         if frame.pose_cam_to_world is None:
@@ -97,8 +117,15 @@ def collect(reloc: Relocalizer, frames: Iterable[SourceFrame], origin: str,
         feats.append([pred.confidence_features.get(n, math.inf) for n in names])
         pos.append(p)
         rot.append(r)
+        raw = decide(pred, RobotFrames.identity(), DEFAULT_COVARIANCE_SCALE, 0.0).raw_covariance
+        if raw is not None:
+            dp, dtheta = pose_error_vectors(pred.pose_cam_to_world, frame.pose_cam_to_world)
+            for store, value in zip(cov, (dp, raw.position, dtheta, raw.rotation), strict=True):
+                store.append(value)
+    blocks = CalibrationData(*(np.array(v).reshape((-1, 3) if k % 2 == 0 else (-1, 3, 3))
+                               for k, v in enumerate(cov)))
     return ConfidenceSamples(np.array(feats, dtype=np.float64).reshape(-1, len(names)),
-                             np.array(pos), np.array(rot), [origin] * len(pos))
+                             np.array(pos), np.array(rot), [origin] * len(pos), blocks)
 
 
 def _frames(frames: list[nv.MappingFrame], _centre: np.ndarray) -> list[nv.MappingFrame]:
@@ -208,8 +235,11 @@ def fit_and_store(checkpoint: Path, held: FrameSource, training: FrameSource,
     """Fit on the held-out blocks and novel views of the training frames; store it.
 
     The model goes to ``checkpoint``'s ``extra["confidence"]``, the fit's calibration error
-    and feature AUCs to ``extra["confidence_fit"]``. Returns printable lines; ValueError
-    without enough views of both outcomes.
+    and feature AUCs to ``extra["confidence_fit"]``; the covariance scales are fitted on the
+    same views (:func:`~structpose_ros.core.covariance.fit_covariance_scale`: views off the
+    path included, so that the published covariance is not only honest next to it) and
+    stored for the solver. Returns printable lines; ValueError without enough views of both
+    outcomes.
     """
     reloc = Relocalizer(str(checkpoint), device=device, log=lambda _m: None)
     parts = [collect(reloc, held, "validation", progress),
@@ -223,10 +253,21 @@ def fit_and_store(checkpoint: Path, held: FrameSource, training: FrameSource,
     model = fit(samples, tolerance, reloc.solver.name)
     rel = reliability(probabilities(model, samples), y)
     info = feature_information(samples, tolerance)
+    lines = []
+    cov = samples.covariance
+    if cov is not None and len(cov) >= MIN_CHECK_FRAMES:
+        scale = CovarianceScale(fit_covariance_scale(cov.position_errors, cov.position_covs),
+                                fit_covariance_scale(cov.rotation_errors, cov.rotation_covs))
+        write_scale(checkpoint, scale, reloc.solver.name, {
+            "fit": f"{len(cov)} views: held-out blocks and novel views (structpose train)"})
+        lines.append(f"covariance scales fitted on the same {len(cov)} views: k_pos "
+                     f"{scale.position:.3g}, k_rot {scale.rotation:.3g} (stored for the "
+                     f"{reloc.solver.name} solver; 'structpose calibrate' refits them)")
     update_extra(checkpoint, {CHECKPOINT_KEY: model.to_dict(), "confidence_fit": {
         "views": {o: int(sum(1 for s in samples.origin if s == o)) for o in set(samples.origin)},
-        "within_tolerance": float(y.mean()), "ece_on_fit": rel["ece"], "feature_auc": info}})
-    lines = [f"confidence: {model.describe()}; fitted on {len(samples)} views "
+        "within_tolerance": float(y.mean()), "ece_on_fit": float(rel["ece"]),
+        "feature_auc": info}})
+    lines += [f"confidence: {model.describe()}; fitted on {len(samples)} views "
              f"({len(parts[0])} validation, {len(parts[1])} novel; {y.mean():.0%} within), "
              f"expected calibration error on them {rel['ece']:.3f}",
              "  feature AUC of 'within tolerance': " + ", ".join(

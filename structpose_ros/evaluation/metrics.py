@@ -279,5 +279,5 @@ def reliability(prob: np.ndarray, correct: np.ndarray, bins: int = RELIABILITY_B
         pred, freq = float(prob[sel].mean()), float(correct[sel].mean())
         rows.append({"bin": [float(edges[b]), float(edges[b + 1])], "predicted": pred,
                      "observed": freq, "count": int(sel.sum())})
-        ece += sel.sum() * abs(freq - pred)
-    return {"bins": rows, "ece": ece / max(len(prob), 1), "frames": int(len(prob))}
+        ece += int(sel.sum()) * abs(freq - pred)
+    return {"bins": rows, "ece": float(ece / max(len(prob), 1)), "frames": int(len(prob))}

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from structpose_ros.core.camera import CameraModel
@@ -98,9 +99,26 @@ def save_checkpoint(path: str | Path, net: StructPoseNet, camera: CameraModel,
         "mean_depth": float(net.mean_depth),
         "input_size": [cfg.input_width, cfg.input_height],
         "camera": camera.to_dict(),
-        "extra": extra or {},
+        "extra": plain(extra or {}),
     }
     return atomic_save(payload, path)
+
+
+def plain(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays made Python numbers and lists (recursively).
+
+    A checkpoint is read with ``weights_only=True``, which refuses numpy objects: whatever a
+    caller puts into ``extra`` must come back readable.
+    """
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(plain(v) for v in value)
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
 
 
 def update_extra(path: str | Path, changes: dict[str, Any]) -> Path:

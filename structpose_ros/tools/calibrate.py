@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 from structpose_ros.bag.frames import FrameReport
 from structpose_ros.core.covariance import CHECKPOINT_KEY, CovarianceScale
@@ -24,30 +23,11 @@ from structpose_ros.evaluation.calibration import (
     check_problem,
     collect,
     fit,
+    write_scale,
 )
 from structpose_ros.evaluation.replay import Predictor
 from structpose_ros.model.config import SOLVERS
 from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
-
-
-def write_scale(checkpoint_path: Path, scale: CovarianceScale, solver: str,
-                provenance: dict[str, Any]) -> None:
-    """Store the factors of ``solver`` in the checkpoint's extra (rewritten atomically)."""
-    from structpose_ros.model.checkpoint import load_checkpoint, update_extra
-
-    extra = load_checkpoint(checkpoint_path).extra
-    stored = extra.get(CHECKPOINT_KEY)
-    per_solver = dict(stored) if isinstance(stored, dict) else {}
-    if "position" in per_solver or "rotation" in per_solver:   # the flat, kabsch-only form
-        per_solver = {"kabsch": {k: per_solver[k] for k in ("position", "rotation")
-                                 if k in per_solver}}
-    per_solver[solver] = {"position": float(scale.position), "rotation": float(scale.rotation)}
-    calibrations = extra.get("covariance_calibration")
-    calibrations = dict(calibrations) if isinstance(calibrations, dict) and \
-        "fit_bags" not in calibrations else {}
-    calibrations[solver] = provenance
-    update_extra(checkpoint_path, {CHECKPOINT_KEY: per_solver,
-                                   "covariance_calibration": calibrations})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
