@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -41,7 +41,7 @@ from structpose_ros.model.confidence import (
     FEATURES,
     ConfidenceModel,
 )
-from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.model.relocalizer import Prediction, Relocalizer
 from structpose_ros.training import novel_views as nv
 from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource, SourceFrame
@@ -96,11 +96,13 @@ class ConfidenceSamples:
 
 
 def collect(reloc: Relocalizer, frames: Iterable[SourceFrame], origin: str,
-            progress: bool = True) -> ConfidenceSamples:
+            progress: bool = True,
+            each: Callable[[SourceFrame, Prediction], None] | None = None
+            ) -> ConfidenceSamples:
     """Features and true errors of every posed frame.
 
     Frames without a pose are skipped; frames without an alignment count as far off, with
-    failed features.
+    failed features. ``each`` is called with every posed frame and its prediction.
     """
     feats, pos, rot = [], [], []
     cov: tuple[list[np.ndarray], ...] = ([], [], [], [])
@@ -109,6 +111,8 @@ def collect(reloc: Relocalizer, frames: Iterable[SourceFrame], origin: str,
         if frame.pose_cam_to_world is None:
             continue
         pred = reloc.predict(frame.rgb, frame.K)
+        if each is not None:
+            each(frame, pred)
         if pred.ok:
             p, r = (float(v) for v in pose_errors(pred.pose_cam_to_world,
                                                   frame.pose_cam_to_world))

@@ -43,6 +43,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                  "pose / depth accuracy and failure awareness of a checkpoint"),
     "bench accuracy": ("structpose_ros.tools.bench_accuracy",
                        "structpose vs PoseNet, PnP-RANSAC, ablations on a synthetic scene"),
+    "bench offpath": ("structpose_ros.tools.bench_offpath",
+                      "a model off its mapped path: accuracy, confidence, covariance"),
     "bench gpu": ("structpose_ros.tools.bench_gpu",
                   "inference and training speed per precision on one GPU (torch, numpy, "
                   "OpenCV only)"),
