@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from structpose_ros.baselines.pnp import pnp_ransac_pose
+from structpose_ros.bench.accuracy import refusal_cut
 from structpose_ros.core.covariance import (
     DEFAULT_COVARIANCE_SCALE,
     FLOOR_STD_M,
@@ -94,11 +95,8 @@ def _summary(pos: np.ndarray, rot: np.ndarray) -> str:
 
 def _refusal_share(quality: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> float:
     """Share of the oracle's p90 cut that refusing the worst 20 % by ``quality`` achieves."""
-    fa = failure_awareness(quality, pos, rot)
-    base = fa["refusal"][0]["p90_position_m"]
-    cut = next(r for r in fa["refusal"] if abs(r["refused"] - 0.2) < 1e-9)["p90_position_m"]
-    oracle = fa["oracle_p90_position_m"]["0.2"]
-    return (base - cut) / (base - oracle) if base > oracle else float("nan")
+    cut, oracle = refusal_cut({"failure_awareness": failure_awareness(quality, pos, rot)})
+    return cut / oracle if oracle > 0 else float("nan")
 
 
 def _coverage(cov: CalibrationData | None, k_pos: float, k_rot: float) -> str:
