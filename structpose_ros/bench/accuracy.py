@@ -11,7 +11,9 @@
    the remaining frames with the same wall-clock budget each (structpose: 3/4 geometry stage,
    1/4 pose stage; the budget, not the profile's epoch counts, ends each stage).
 3. Chooses the solver and its settings on both validation sets (near-path, far;
-   :mod:`structpose_ros.evaluation.solver_sweep`) and stores the choice in model.pt.
+   :mod:`structpose_ros.evaluation.solver_sweep`) and stores the choice in model.pt, then
+   fits the calibrated confidence and the covariance scales on the near-path blocks and
+   novel views of the training frames (:mod:`structpose_ros.evaluation.confidence`).
 4. Evaluates on the test frames and on both validation sets: structpose with the chosen
    solver and with the other one, uniform weights under the chosen solver, the RGB-D mode
    (the rendered depth in place of the predicted one where valid), the geometry stage
@@ -23,7 +25,13 @@
    the 90th-percentile position error by at least 70% of what refusing the 20% largest true
    errors cuts, and the calibrated covariance's 95% ellipsoid holding 80-99% of the position
    errors (factors fitted on one half of the test frames and checked on the other, both
-   ways; the coverage with the built-in factors is printed beside it).
+   ways; the coverage with the built-in factors is printed beside it). The claims of the
+   novel-views issue follow (:func:`_claims`): medians <= 0.07 m / 2 deg and >= 20 % within
+   5 cm / 5 deg on test, ahead of PnP-RANSAC on test and far validation, the near-path
+   median within 5 % of :data:`NEAR_PATH_REFERENCE_M`, learned weights ahead of uniform on
+   every set, the confidence's refusal cut and calibration error on test and far
+   validation, what ``min_quality`` publishes near the path, and the published covariance's
+   coverage on test and far validation.
 
 Full run: about 76 minutes on 2 CPU cores (budget 36 min per method); ``--quick``: a tiny
 scene and 45 s per method, a smoke run of the whole harness in under 6 minutes whose numbers
