@@ -75,12 +75,6 @@ class ConfidenceSamples:
         """(N,) bool: within both tolerances (metres, degrees)."""
         return (self.position_error_m <= tolerance[0]) & (self.rotation_error_deg <= tolerance[1])
 
-    def where(self, origin: str) -> ConfidenceSamples:
-        """The samples of one origin."""
-        keep = [i for i, o in enumerate(self.origin) if o == origin]
-        return ConfidenceSamples(self.features[keep], self.position_error_m[keep],
-                                 self.rotation_error_deg[keep], [origin] * len(keep))
-
     @staticmethod
     def join(parts: Iterable[ConfidenceSamples]) -> ConfidenceSamples:
         """One set of several."""
