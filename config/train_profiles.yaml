@@ -2,12 +2,24 @@
 # structpose_ros/training/config.py (PROFILES), the source of truth:
 #   structpose train --write-profiles config/train_profiles.yaml
 # A file passed with --config holds any subset of these fields (plus an optional
-# `profile: NAME` to start from); flags override both.
+# `profile: NAME` to start from); flags override both. The fields of `model` and
+# `solver` may also be given by their flat keys, the names of their flags
+# (`input_width: 160`, `solver: kabsch`, `solver_iterations: 5`).
 paper:
-  input_width: 640
-  input_height: 480
-  padding_mode: zeros
-  scene_kernel: 3
+  model:
+    input_width: 640
+    input_height: 480
+    scene_channels: 256
+    scene_kernel: 3
+    decoder_mid16: 128
+    decoder_mid8: 64
+    depth_head16_channels: 256
+    depth_head8_channels: 128
+    weight_channels:
+    - 64
+    - 128
+    - 512
+    padding_mode: zeros
   seed: 0
   batch_size: 4
   workers: 0
@@ -25,10 +37,11 @@ paper:
   stage2_lr_other: 1.0e-06
   stage2_schedule: constant
   stage2_time_budget_s: 0.0
-  solver: robust
-  solver_iterations: 3
-  solver_scale_m: 0.05
-  solver_depth_prior: .inf
+  solver:
+    name: robust
+    iterations: 3
+    scale_m: 0.05
+    depth_prior: .inf
   stage2_through_solver: false
   weight_decay: 0.0
   grad_clip_norm: 0.0
@@ -53,10 +66,20 @@ paper:
   cache_frames: true
   backbone_weights: ''
 cpu:
-  input_width: 160
-  input_height: 120
-  padding_mode: zeros
-  scene_kernel: 3
+  model:
+    input_width: 160
+    input_height: 120
+    scene_channels: 256
+    scene_kernel: 3
+    decoder_mid16: 128
+    decoder_mid8: 64
+    depth_head16_channels: 256
+    depth_head8_channels: 128
+    weight_channels:
+    - 64
+    - 128
+    - 512
+    padding_mode: zeros
   seed: 0
   batch_size: 8
   workers: 0
@@ -74,10 +97,11 @@ cpu:
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
-  solver: robust
-  solver_iterations: 3
-  solver_scale_m: 0.05
-  solver_depth_prior: .inf
+  solver:
+    name: robust
+    iterations: 3
+    scale_m: 0.05
+    depth_prior: .inf
   stage2_through_solver: false
   weight_decay: 0.0
   grad_clip_norm: 0.0
@@ -102,10 +126,20 @@ cpu:
   cache_frames: true
   backbone_weights: ''
 demo:
-  input_width: 160
-  input_height: 120
-  padding_mode: zeros
-  scene_kernel: 3
+  model:
+    input_width: 160
+    input_height: 120
+    scene_channels: 256
+    scene_kernel: 3
+    decoder_mid16: 128
+    decoder_mid8: 64
+    depth_head16_channels: 256
+    depth_head8_channels: 128
+    weight_channels:
+    - 64
+    - 128
+    - 512
+    padding_mode: zeros
   seed: 0
   batch_size: 8
   workers: 0
@@ -123,10 +157,11 @@ demo:
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
-  solver: robust
-  solver_iterations: 3
-  solver_scale_m: 0.05
-  solver_depth_prior: .inf
+  solver:
+    name: robust
+    iterations: 3
+    scale_m: 0.05
+    depth_prior: .inf
   stage2_through_solver: false
   weight_decay: 0.0
   grad_clip_norm: 0.0

@@ -202,11 +202,191 @@ def test_flags_override_the_yaml_file_which_overrides_the_profile(tmp_path):
     args = parser.parse_args(["s", "o", "--config", str(path), "--batch-size", "6",
                               "--mask-loss", "--shift-max-px", "8"])
     cfg = config_from_args(args)
-    assert (cfg.input_width, cfg.stage1_epochs, cfg.batch_size) == (160, 3, 6)
+    assert (cfg.model.input_width, cfg.stage1_epochs, cfg.batch_size) == (160, 3, 6)
     assert cfg.mask_loss and cfg.shift_max_px == 8
     assert config_from_args(parser.parse_args(["s", "o"])) == tc.TrainConfig()
     with pytest.raises(tc.ConfigError, match="multiple of 8"):
         config_from_args(parser.parse_args(["s", "o", "--shift-max-px", "12"]))
+
+
+#: A run's OUT_DIR/config.yaml as the versions before ModelConfig and SolverConfig were nested
+#: into TrainConfig wrote it (flat keys; the cpu profile with TINY, 1 + 1 epochs, all
+#: checkpoints kept). Literal on purpose: the old format, not what the code writes now.
+OLD_FLAT_CONFIG_YAML = """\
+input_width: 64
+input_height: 48
+padding_mode: zeros
+scene_kernel: 3
+seed: 0
+batch_size: 2
+workers: 0
+precision: auto
+stage1_epochs: 1
+stage1_lr: 0.0003
+stage1_schedule: cosine
+stage1_lr_step_epochs: 20
+stage1_lr_gamma: 0.1
+alpha_half_depth: 0.5
+mask_loss: false
+stage1_time_budget_s: 0.0
+stage2_epochs: 1
+stage2_lr_weights: 0.001
+stage2_lr_other: 1.0e-05
+stage2_schedule: cosine
+stage2_time_budget_s: 0.0
+solver: robust
+solver_iterations: 3
+solver_scale_m: 0.05
+solver_depth_prior: .inf
+stage2_through_solver: false
+weight_decay: 0.0
+grad_clip_norm: 0.0
+cosine_floor: 0.01
+jitter_brightness: 0.3
+jitter_contrast: 0.3
+jitter_saturation: 0.3
+shift_max_px: 24
+shift_stage2: true
+rotate_probability: 0.5
+rotate_max_deg: 0.0
+novel_view_probability: 0.0
+novel_view_probability_stage2: 0.0
+novel_view_shift_m: 0.3
+novel_view_height_m: 0.1
+novel_view_yaw_deg: 25.0
+novel_view_pitch_deg: 10.0
+novel_view_roll_deg: 5.0
+keep_checkpoints: 0
+save_geometry_model: false
+model_storage: float16
+cache_frames: true
+backbone_weights: ''
+"""
+
+
+def _old_run_config():
+    return tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=1,
+                                     keep_checkpoints=0)
+
+
+def test_an_old_flat_config_yaml_still_loads(tmp_path):
+    from structpose_ros.model.config import ModelConfig, SolverConfig
+
+    path = tmp_path / "config.yaml"
+    path.write_text(OLD_FLAT_CONFIG_YAML)
+    cfg = tc.build_config("paper", path)      # what `structpose train --resume` reads
+    assert cfg == _old_run_config()
+    assert cfg.model == ModelConfig(input_width=64, input_height=48, padding_mode="zeros",
+                                    scene_kernel=3)
+    assert cfg.solver == SolverConfig("robust", 3, 0.05, float("inf"))
+    # The flat dict an old checkpoint's extra holds reads the same.
+    assert tc.from_dict(yaml.safe_load(OLD_FLAT_CONFIG_YAML), "old.pt") == cfg
+    # What the code writes now is nested, and reads back to the same configuration.
+    written = yaml.safe_load(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    assert written["model"]["input_width"] == 64 and "input_width" not in written
+    assert written["solver"] == {"name": "robust", "iterations": 3, "scale_m": 0.05,
+                                 "depth_prior": float("inf")}
+    assert tc.from_dict(written) == cfg
+    # The flat view (describe, the resume check) keeps the old keys and values.
+    assert cfg.to_flat_dict() == yaml.safe_load(OLD_FLAT_CONFIG_YAML) | {
+        k: v for k, v in cfg.to_flat_dict().items()
+        if k in ("scene_channels", "decoder_mid16", "decoder_mid8", "depth_head16_channels",
+                 "depth_head8_channels", "weight_channels")}
+    assert "  input_width = 64" in cfg.describe() and "  solver = 'robust'" in cfg.describe()
+
+
+def test_model_fields_are_checked_once_by_model_config():
+    from dataclasses import fields
+
+    from structpose_ros.model.config import ModelConfig, SolverConfig
+
+    names = {f.name for f in fields(tc.TrainConfig)}
+    assert {"model", "solver"} <= names
+    assert names.isdisjoint(f.name for f in fields(ModelConfig))   # no copies of its fields
+    assert not {"solver_iterations", "solver_scale_m", "solver_depth_prior"} & names
+    cases = {
+        "ModelConfig.input_width must be a positive multiple of 8, got 100":
+            {"input_width": 100},
+        "ModelConfig.input_height must be a positive multiple of 8, got 484":
+            {"model": {"input_height": 484}},
+        "ModelConfig.scene_kernel must be odd, got 2": {"scene_kernel": 2},
+        r"ModelConfig.padding_mode must be one of \('zeros', 'reflect'\), got 'circular'":
+            {"model": {"padding_mode": "circular"}},
+        r"TrainConfig.solver: solver iterations must be an integer in \[0, 50\], got 99":
+            {"solver_iterations": 99},
+        "TrainConfig.solver: solver must be one of": {"solver": {"name": "ransac"}},
+        "scene_kernel must be an integer, got 'x'": {"scene_kernel": "x"},
+        r"unknown model keys \['scene_kernels'\]": {"model": {"scene_kernels": 3}},
+        r"input_width is given twice \(input_width and model.input_width\)":
+            {"input_width": 64, "model": {"input_width": 64}},
+        "model must be a mapping of ModelConfig fields": {"model": 160},
+    }
+    for message, values in cases.items():
+        with pytest.raises(tc.ConfigError, match=message):
+            tc.from_dict(values, "run.yaml")
+    with pytest.raises(tc.ConfigError, match="TrainConfig.model must be a ModelConfig"):
+        tc.TrainConfig(model={"input_width": 64})
+    with pytest.raises(ValueError, match="ModelConfig.input_width"):   # before TrainConfig
+        tc.TrainConfig(model=ModelConfig(input_width=100))
+    model = ModelConfig(input_width=64, input_height=48, scene_kernel=1, padding_mode="reflect")
+    cfg = tc.TrainConfig(model=model, solver=SolverConfig("kabsch"))
+    assert cfg.model is model and cfg.input_size == (64, 48)
+    assert tc.from_dict(cfg.to_dict()) == cfg
+
+
+def test_profiles_and_yaml_files_accept_the_nested_form_or_the_flat_keys(tmp_path):
+    nested, flat = tmp_path / "nested.yaml", tmp_path / "flat.yaml"
+    nested.write_text("profile: cpu\nmodel: {input_width: 64, padding_mode: reflect}\n"
+                      "solver: {name: kabsch, iterations: 5}\n")
+    flat.write_text("profile: cpu\ninput_width: 64\npadding_mode: reflect\nsolver: kabsch\n"
+                    "solver_iterations: 5\n")
+    a, b = tc.build_config("paper", nested), tc.build_config("paper", flat)
+    assert a == b
+    # A layer changes only the fields it gives: the cpu profile's input height stays.
+    assert a.input_size == (64, 120) and a.model.padding_mode == "reflect"
+    assert (a.solver.name, a.solver.iterations, a.solver.scale_m) == ("kabsch", 5, 0.05)
+    assert a == tc.profile("cpu").replace(input_width=64, padding_mode="reflect",
+                                          solver="kabsch", solver_iterations=5)
+    assert a == tc.profile("cpu").replace(model={"input_width": 64, "padding_mode": "reflect"},
+                                          solver={"name": "kabsch", "iterations": 5})
+    # Flags (flat) over a file's nested values over the profile's nested ones.
+    assert tc.build_config("paper", nested, {"input_width": 80}).input_size == (80, 120)
+    # The profiles themselves: nested in PROFILES, nested in config/train_profiles.yaml,
+    # and the same when written with the flat keys.
+    assert tc.PROFILES["cpu"]["model"] == {"input_width": 160, "input_height": 120}
+    old_cpu = {k: v for k, v in tc.PROFILES["cpu"].items() if k != "model"} | {
+        "input_width": 160, "input_height": 120}
+    assert tc.from_dict(old_cpu) == tc.profile("cpu")
+    values = yaml.safe_load((REPO / "config" / "train_profiles.yaml").read_text())
+    assert values["demo"]["model"]["input_width"] == 160
+    assert values["paper"]["solver"]["name"] == "robust"
+
+
+def test_flags_stay_the_flat_names_for_the_nested_fields():
+    import argparse
+
+    from structpose_ros.model.config import ModelConfig, SolverConfig
+    from structpose_ros.tools.options import flag_overrides
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["s", "o", "--profile", "cpu", "--input-width", "64",
+                              "--input-height", "48", "--padding-mode", "reflect",
+                              "--scene-kernel", "1", "--solver", "kabsch",
+                              "--solver-iterations", "5", "--solver-scale-m", "0.1"])
+    assert flag_overrides(args) == {"input_width": 64, "input_height": 48,
+                                    "scene_kernel": 1, "padding_mode": "reflect",
+                                    "solver": "kabsch", "solver_iterations": 5,
+                                    "solver_scale_m": 0.1}
+    cfg = config_from_args(args)
+    assert cfg.model == ModelConfig(64, 48, scene_kernel=1, padding_mode="reflect")
+    assert cfg.solver == SolverConfig("kabsch", 5, 0.1)
+    assert cfg.batch_size == 8                    # the rest from the profile
+    assert [f.name for f in tc.flag_fields()][:4] == ["input_width", "input_height",
+                                                      "scene_channels", "scene_kernel"]
+    with pytest.raises(tc.ConfigError, match="ModelConfig.input_width must be a positive "
+                                             "multiple of 8"):
+        config_from_args(parser.parse_args(["s", "o", "--input-width", "100"]))
 
 
 # ------------------------------------------------------------------------------ training
@@ -257,6 +437,7 @@ def test_pose_stage_freezes_batchnorm_and_barely_moves_non_weighting_parameters(
     assert moved_weighting > 50 * moved_other
 
 
+@pytest.mark.e2e
 def test_paper_profile_trains_a_few_steps_at_640x480(tmp_path):
     scene = write_tiny_scene(tmp_path / "room", train_frames=2, test_frames=1, size=(640, 480))
     cfg = tc.profile("paper").replace(batch_size=2, stage1_epochs=1, stage2_epochs=1,
@@ -286,8 +467,10 @@ def test_resume_continues_bit_identically(scene, tmp_path):
     assert a.keys() == b.keys()
     for name in a:
         assert torch.equal(a[name], b[name]), name
+    written = (tmp_path / "cut" / "config.yaml").read_text()
     with pytest.raises(Exception, match="different settings"):
         Trainer(cfg.replace(stage1_lr=1e-3), data, tmp_path / "cut", **quiet).run(resume=True)
+    assert (tmp_path / "cut" / "config.yaml").read_text() == written  # a refusal leaves it
 
 
 def test_resume_from_a_complete_geometry_stage_may_change_the_pose_stage(scene, tmp_path):
@@ -311,6 +494,39 @@ def test_resume_from_a_complete_geometry_stage_may_change_the_pose_stage(scene, 
     with pytest.raises(Exception, match="stage1_lr"):
         Trainer(other.replace(stage1_lr=1e-3), data, tmp_path / "third", **quiet).run(
             resume=True)
+
+
+def test_resume_of_an_old_run_with_a_flat_config_and_checkpoint_still_works(scene, tmp_path):
+    from structpose_ros.model.checkpoint import update_extra
+    from structpose_ros.tools.cli import main
+
+    cfg = _old_run_config()
+    quiet = {"progress": False, "log": lambda m: None}
+    Trainer(cfg, _data(scene, cfg), tmp_path / "first", **quiet).run()
+    first = tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt"
+    # OUT_DIR as an earlier version left it: a flat config.yaml, a flat config in the
+    # checkpoint's training state.
+    old_dir = tmp_path / "old"
+    (old_dir / "checkpoints").mkdir(parents=True)
+    (old_dir / "config.yaml").write_text(OLD_FLAT_CONFIG_YAML)
+    old = shutil.copy(first, old_dir / "checkpoints")
+    state = load_checkpoint(old).extra["training"]
+    update_extra(old, {"training": {**state, "config": yaml.safe_load(OLD_FLAT_CONFIG_YAML)}})
+    assert load_checkpoint(old).extra["training"]["config"]["input_width"] == 64
+    spare = shutil.copytree(old_dir, tmp_path / "spare")
+    assert main(["train", str(scene), str(old_dir), "--resume", "--no-progress"]) == 0
+    rows = list(__import__("csv").DictReader(open(old_dir / "epochs.csv")))
+    assert [r["stage"] for r in rows] == ["2"]   # continued: only the pose stage ran
+    assert load_checkpoint(old_dir / "model.pt").model_config.input_size == (64, 48)
+    assert yaml.safe_load((old_dir / "config.yaml").read_text())["model"]["input_width"] == 64
+    # A changed input size still refuses to resume, naming the field, against the old flat
+    # checkpoint and against a nested one.
+    taller = cfg.replace(input_height=56)
+    data = _data(scene, taller)
+    for out in (spare, tmp_path / "first"):
+        with pytest.raises(TrainingError, match=r"different settings: input_height=48 "
+                                                r"\(now 56\); resume with the original"):
+            Trainer(taller, data, out, **quiet).run(resume=True)
 
 
 def test_validation_blocks_are_frames_10_and_11_of_every_twenty():
@@ -368,6 +584,7 @@ def test_train_with_holdout_but_no_held_out_frames_warns_and_keeps_the_solver(tm
     assert "confidence" not in extra
 
 
+@pytest.mark.e2e
 def test_bfloat16_training_runs_both_stages_and_lowers_the_loss_like_float32(scene, tmp_path):
     cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=1,
                                     stage1_schedule="constant", keep_checkpoints=1,

@@ -8,7 +8,6 @@ below (:class:`~structpose_ros.training.sources.SourceConfig`,
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 from typing import Any
 
 from structpose_ros.bag.config import BagSourceConfig
@@ -18,6 +17,7 @@ from structpose_ros.training.config import (
     ConfigError,
     TrainConfig,
     build_config,
+    flag_fields,
     load_yaml,
 )
 from structpose_ros.training.sources import HOLDOUTS, SourceConfig
@@ -101,7 +101,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                        help="base profile (default: paper, or the --config file's `profile`)")
     group.add_argument("--config", default=None, metavar="YAML",
                        help="YAML file of training config fields")
-    for f in fields(TrainConfig):
+    for f in flag_fields():   # the nested model and solver fields by their flat keys too
         kind = type(f.default)
         dest = f"cfg_{f.name}"
         if kind is bool:
@@ -117,7 +117,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 def flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The field values given explicitly on the command line."""
     out = {}
-    for f in fields(TrainConfig):
+    for f in flag_fields():
         value = getattr(args, f"cfg_{f.name}", None)
         if value is not None:
             out[f.name] = value

@@ -6,17 +6,26 @@ command-line flags (one per field, ``--stage1-epochs 30``). :data:`PROFILES` is 
 source of truth; ``config/train_profiles.yaml`` in the repository is generated from it
 (``structpose train --write-profiles config/train_profiles.yaml``) and a test keeps the two
 equal.
+
+:class:`TrainConfig` holds the network's sizes as a
+:class:`~structpose_ros.model.config.ModelConfig` (``model``) and the run-time pose solver as
+a :class:`~structpose_ros.model.config.SolverConfig` (``solver``): those classes define and
+check their fields, once. Every field of theirs also has a flat key (:data:`FLAT_KEYS`): the
+model's fields go by their own names (``input_width``), the solver's by ``solver_`` + theirs
+(``solver_iterations``; its ``name`` is ``solver``). The flat keys are the command-line flags
+(``--input-width 160``) and the keys of ``config.yaml`` files and checkpoints written before
+the nesting; a mapping (profile, YAML file, checkpoint, :meth:`TrainConfig.replace`) may give
+a field either way: ``model: {input_width: 160}`` or ``input_width: 160``.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-from structpose_ros.model.config import PADDING_MODES, SolverConfig
+from structpose_ros.model.config import DEFAULT_SOLVER, ModelConfig, SolverConfig
 from structpose_ros.training.novel_views import ViewDistribution
 
 SCHEDULES = ("constant", "step", "cosine")
@@ -38,13 +47,11 @@ class TrainConfig:
     other parameter at ``stage2_lr_other``, BatchNorm statistics frozen (docs/method.md).
     """
 
-    #: Network input size in pixels (multiples of 8); images and K are resized to it.
-    input_width: int = 640
-    input_height: int = 480
-    #: Padding of every padded convolution: ``zeros`` or ``reflect`` (ModelConfig).
-    padding_mode: str = "zeros"
-    #: Kernel size of the scene-coordinate head's hidden convolutions (docs/method.md, step 3).
-    scene_kernel: int = 3
+    #: The network (structpose_ros.model.config.ModelConfig, which checks it): the input size
+    #: in pixels (``input_width``, ``input_height``: multiples of 8; images and K are resized
+    #: to it), ``padding_mode`` of every padded convolution (``zeros`` or ``reflect``), the
+    #: scene-coordinate head's ``scene_kernel`` (docs/method.md, step 3) and channel counts.
+    model: ModelConfig = ModelConfig()
     #: Seeds the initial weights, the frame order and the augmentation.
     seed: int = 0
     #: Images per optimiser step (the paper does not state its batch size).
@@ -78,15 +85,12 @@ class TrainConfig:
     stage2_schedule: str = "constant"
     stage2_time_budget_s: float = 0.0
     # -- pose solver (stored in model.pt; structpose_ros/model/solver.py) ----------------
-    #: The run-time solver stored in model.pt, ``kabsch`` or ``robust`` (the default:
-    #: model.config.DEFAULT_SOLVER); ``--holdout exclude`` replaces it with the one chosen on
-    #: the validation frames.
-    solver: str = "robust"
-    #: ``robust``: re-weighted Kabsch steps, Cauchy scale (metres), per-ray depth prior
-    #: weight (inf: no depth step).
-    solver_iterations: int = 3
-    solver_scale_m: float = 0.05
-    solver_depth_prior: float = math.inf
+    #: The run-time solver stored in model.pt (structpose_ros.model.config.SolverConfig,
+    #: which checks it; default DEFAULT_SOLVER): ``solver`` (its name: ``kabsch`` or
+    #: ``robust``), and for ``robust`` ``solver_iterations`` re-weighted Kabsch steps, Cauchy
+    #: scale ``solver_scale_m`` (metres), per-ray ``solver_depth_prior`` weight (inf: no depth
+    #: step). ``--holdout exclude`` replaces it with the one chosen on the validation frames.
+    solver: SolverConfig = DEFAULT_SOLVER
     #: Stage 2 trains the weights through the run-time solver (else through plain Kabsch).
     stage2_through_solver: bool = False
     # -- optimiser -------------------------------------------------------------------------
@@ -139,37 +143,24 @@ class TrainConfig:
     backbone_weights: str = ""
 
     def __post_init__(self) -> None:
-        self._check_sizes()
+        for name, kind in SECTIONS.items():
+            if not isinstance(getattr(self, name), kind):
+                raise ConfigError(f"TrainConfig.{name} must be a {kind.__name__}, got "
+                                  f"{getattr(self, name)!r}")
         self._check_ranges()
+        if self.shift_max_px % 8:
+            raise ConfigError(f"TrainConfig.shift_max_px must be a multiple of 8 (the output "
+                              f"stride), got {self.shift_max_px}")
         for name in ("stage1_schedule", "stage2_schedule"):
             if getattr(self, name) not in SCHEDULES:
                 raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
                                   f"got {getattr(self, name)!r}")
-        try:
-            self.solver_config()
-        except ValueError as err:
-            raise ConfigError(f"TrainConfig: {err}") from None
-        if self.padding_mode not in PADDING_MODES:
-            raise ConfigError(f"TrainConfig.padding_mode must be one of {PADDING_MODES}, got "
-                              f"{self.padding_mode!r}")
         if self.precision not in TRAINING_PRECISIONS:
             raise ConfigError(f"TrainConfig.precision must be one of {TRAINING_PRECISIONS}, "
                               f"got {self.precision!r}")
         if self.model_storage not in STORAGES:
             raise ConfigError(f"TrainConfig.model_storage must be one of {STORAGES}, got "
                               f"{self.model_storage!r}")
-
-    def _check_sizes(self) -> None:
-        for name in ("input_width", "input_height"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0 or value % 8:
-                raise ConfigError(f"TrainConfig.{name} must be a positive multiple of 8, "
-                                  f"got {value!r}")
-        if self.shift_max_px % 8:
-            raise ConfigError(f"TrainConfig.shift_max_px must be a multiple of 8 (the output "
-                              f"stride), got {self.shift_max_px}")
-        if self.scene_kernel % 2 != 1:
-            raise ConfigError(f"TrainConfig.scene_kernel must be odd, got {self.scene_kernel}")
 
     def _check_ranges(self) -> None:
         positive = ("batch_size", "stage1_lr_step_epochs")
@@ -203,8 +194,8 @@ class TrainConfig:
 
     @property
     def input_size(self) -> tuple[int, int]:
-        """(width, height) of the network input in pixels."""
-        return self.input_width, self.input_height
+        """(width, height) of the network input in pixels (``model``'s)."""
+        return self.model.input_size
 
     @property
     def needs_full_depth(self) -> bool:
@@ -224,22 +215,76 @@ class TrainConfig:
                                 pitch_deg=self.novel_view_pitch_deg,
                                 roll_deg=self.novel_view_roll_deg)
 
-    def solver_config(self) -> SolverConfig:
-        """The run-time pose solver these fields describe."""
-        return SolverConfig(self.solver, self.solver_iterations, self.solver_scale_m,
-                            self.solver_depth_prior)
-
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict of every field (for checkpoints, YAML and printing)."""
-        return dataclasses.asdict(self)
+        """Plain dict of every field, ``model`` and ``solver`` nested (checkpoints, YAML)."""
+        return {f.name: getattr(self, f.name).to_dict() if f.name in SECTIONS
+                else getattr(self, f.name) for f in fields(self)}
+
+    def to_flat_dict(self) -> dict[str, Any]:
+        """Plain dict of every field by its flat key (:data:`FLAT_KEYS`), in field order."""
+        out: dict[str, Any] = {}
+        for name, value in self.to_dict().items():
+            if name in SECTIONS:
+                out.update({FLAT_KEYS[name][k]: v for k, v in value.items()})
+            else:
+                out[name] = value
+        return out
 
     def replace(self, **changes: Any) -> TrainConfig:
-        """Copy with fields replaced (validated like the constructor)."""
-        return from_dict({**self.to_dict(), **changes}, "TrainConfig.replace")
+        """Copy with fields replaced, by flat key or nested (validated like the constructor).
+
+        ``replace(input_width=64)`` changes one field of ``model``; ``replace(model=...)``
+        (a ModelConfig or a mapping of some of its fields) changes those.
+        """
+        source = "TrainConfig.replace"
+        return _build(_merge(_nest(self.to_dict(), source), _nest(changes, source)), source)
 
     def describe(self) -> str:
-        """One ``name = value`` line per field, for the start of a run."""
-        return "\n".join(f"  {k} = {v!r}" for k, v in self.to_dict().items())
+        """One ``name = value`` line per field by its flat key, for the start of a run."""
+        return "\n".join(f"  {k} = {v!r}" for k, v in self.to_flat_dict().items())
+
+
+#: The nested configurations of :class:`TrainConfig`: field name -> class.
+SECTIONS: dict[str, type[ModelConfig] | type[SolverConfig]] = {
+    "model": ModelConfig, "solver": SolverConfig}
+#: The flat key of every field of a section: ``FLAT_KEYS[section][field]``.
+FLAT_KEYS: dict[str, dict[str, str]] = {
+    "model": {f.name: f.name for f in fields(ModelConfig)},
+    "solver": {f.name: "solver" if f.name == "name" else f"solver_{f.name}"
+               for f in fields(SolverConfig)},
+}
+#: Flat key -> (section, field).
+_FLAT = {flat: (section, name) for section, names in FLAT_KEYS.items()
+         for name, flat in names.items()}
+#: The defaults, nested (:meth:`TrainConfig.to_dict`).
+_DEFAULTS = TrainConfig().to_dict()
+_OWN = {name: v for name, v in _DEFAULTS.items() if name not in SECTIONS}
+#: Flat key -> its default in :class:`TrainConfig` (whose type the values must have).
+_FLAT_DEFAULTS = {FLAT_KEYS[section][k]: v for section in SECTIONS
+                  for k, v in _DEFAULTS[section].items()}
+
+
+class FlagField(NamedTuple):
+    """A scalar field as the command line sees it: its flat key and default."""
+
+    name: str
+    default: bool | int | float | str
+
+
+def flag_fields() -> list[FlagField]:
+    """Every scalar field by its flat key, in field order (one ``--flag`` each).
+
+    The sections' fields are in it (``--input-width``, ``--solver-iterations``); tuple
+    fields (``weight_channels``) are set in YAML only.
+    """
+    out = []
+    for name, value in _DEFAULTS.items():
+        if name in SECTIONS:
+            out += [FlagField(FLAT_KEYS[name][k], v) for k, v in value.items()
+                    if isinstance(v, (bool, int, float, str))]
+        else:
+            out.append(FlagField(name, value))
+    return out
 
 
 #: The named profiles as overrides of the :class:`TrainConfig` defaults.
@@ -256,14 +301,14 @@ class TrainConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
-        "input_width": 160, "input_height": 120, "batch_size": 8,
+        "model": {"input_width": 160, "input_height": 120}, "batch_size": 8,
         "stage1_epochs": 30, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
         "stage2_epochs": 10, "stage2_schedule": "cosine", "stage2_lr_other": 1e-5,
         "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
         "shift_max_px": 24,
     },
     "demo": {
-        "input_width": 160, "input_height": 120, "batch_size": 8,
+        "model": {"input_width": 160, "input_height": 120}, "batch_size": 8,
         "stage1_epochs": 12, "stage1_lr": 3e-4, "stage1_schedule": "cosine",
         "stage2_epochs": 4, "stage2_schedule": "cosine", "stage2_lr_other": 1e-5,
         "jitter_brightness": 0.3, "jitter_contrast": 0.3, "jitter_saturation": 0.3,
@@ -271,12 +316,11 @@ PROFILES: dict[str, dict[str, Any]] = {
     },
 }
 
-_FIELDS = {f.name: f for f in fields(TrainConfig)}
-
 
 def _coerce(name: str, value: Any, source: str) -> Any:
-    """Check a YAML value's type against the field's (ints accepted for floats)."""
-    kind = type(_FIELDS[name].default)
+    """Check a value's type against the field's, by flat key (ints accepted for floats)."""
+    default = _OWN[name] if name in _OWN else _FLAT_DEFAULTS[name]
+    kind = type(default)
     if kind is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{source}: {name} must be true or false, got {value!r}")
@@ -295,20 +339,86 @@ def _coerce(name: str, value: Any, source: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{source}: {name} must be a string, got {value!r}")
         return value
+    if kind is list:
+        if not isinstance(value, (list, tuple)) or any(
+                isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise ConfigError(f"{source}: {name} must be a list of integers, got {value!r}")
+        return list(value)
     return value
 
 
-def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
-    """A validated :class:`TrainConfig` from field values; unknown keys are an error."""
-    unknown = sorted(set(values) - set(_FIELDS))
+#: Every key a mapping of training config values may have.
+_KNOWN = sorted({*_OWN, *_FLAT, *SECTIONS})
+
+
+def _nest(values: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """``values`` (flat keys, nested sections or both) type-checked, in the nested form.
+
+    A section's fields come back as a mapping of those given (the rest keep their values
+    from the layer below, :func:`_merge`); a field given both flat and nested is an error.
+    """
+    unknown = sorted(k for k in values if k not in _KNOWN)
     if unknown:
-        raise ConfigError(f"{source}: unknown training config keys {unknown}; "
-                          f"known: {sorted(_FIELDS)}")
-    typed = {k: _coerce(k, v, source) for k, v in values.items()}
+        raise ConfigError(f"{source}: unknown training config keys {unknown}; known: {_KNOWN}")
+    out: dict[str, Any] = {}
+    given: dict[tuple[str, str], str] = {}
+
+    def put(section: str, name: str, value: Any, how: str) -> None:
+        flat = FLAT_KEYS[section][name]
+        if (section, name) in given:
+            raise ConfigError(f"{source}: {flat} is given twice ({given[section, name]} and "
+                              f"{how})")
+        given[section, name] = how
+        out.setdefault(section, {})[name] = _coerce(flat, value, source)
+
+    for key, value in values.items():
+        if key in SECTIONS and isinstance(value, (Mapping, SECTIONS[key])):
+            items = value if isinstance(value, Mapping) else value.to_dict()
+            unknown = sorted(set(items) - set(FLAT_KEYS[key]))
+            if unknown:
+                raise ConfigError(f"{source}: unknown {key} keys {unknown}; known: "
+                                  f"{sorted(FLAT_KEYS[key])}")
+            for name, v in items.items():
+                put(key, name, v, f"{key}.{name}")
+        elif key in _FLAT:
+            put(*_FLAT[key], value, key)
+        elif key in SECTIONS:
+            raise ConfigError(f"{source}: {key} must be a mapping of "
+                              f"{SECTIONS[key].__name__} fields, got {value!r}")
+        else:
+            out[key] = _coerce(key, value, source)
+    return out
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Nested values ``over`` applied on top of ``base`` (sections field by field)."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = {**out.get(key, {}), **value} if key in SECTIONS else value
+    return out
+
+
+def _build(nested: dict[str, Any], source: str) -> TrainConfig:
+    """The validated :class:`TrainConfig` of :func:`_nest`'s form; sections check their own."""
+    values = dict(nested)
     try:
-        return TrainConfig(**typed)
-    except ConfigError as err:
+        if "model" in values:
+            values["model"] = ModelConfig.from_dict({**_DEFAULTS["model"], **values["model"]})
+        if "solver" in values:
+            values["solver"] = SolverConfig.from_dict({**_DEFAULTS["solver"], **values["solver"]},
+                                                      "TrainConfig.solver")
+        return TrainConfig(**values)
+    except ValueError as err:   # ConfigError, and the sections' own ValueErrors
         raise ConfigError(f"{source}: {err}") from None
+
+
+def from_dict(values: Mapping[str, Any], source: str = "config") -> TrainConfig:
+    """A validated :class:`TrainConfig` from field values, flat or nested.
+
+    Unknown keys are an error. Reads what :meth:`TrainConfig.to_dict` writes and the flat
+    dicts of older checkpoints and ``config.yaml`` files (the module's docstring).
+    """
+    return _build(_nest(values, source), source)
 
 
 def profile(name: str) -> TrainConfig:
@@ -343,27 +453,26 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
 
 def build_config(profile_name: str = "paper", yaml_path: str | Path | None = None,
                  overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """Profile, then the YAML file's values, then ``overrides`` (flags), validated."""
-    values: dict[str, Any] = {}
+    """Profile, then the YAML file's values, then ``overrides`` (flags), validated.
+
+    Each layer may give a section's fields flat or nested; a later layer changes only the
+    fields it gives.
+    """
     file_values: dict[str, Any] = {}
     if yaml_path is not None:
         file_values = load_yaml(yaml_path)
         profile_name = str(file_values.pop("profile", profile_name))
     if profile_name not in PROFILES:
         raise ConfigError(f"unknown training profile {profile_name!r}; known: {sorted(PROFILES)}")
-    values.update(PROFILES[profile_name])
     source = f"profile {profile_name}"
+    values = _nest(PROFILES[profile_name], source)
     if yaml_path is not None:
-        unknown = sorted(set(file_values) - set(_FIELDS))
-        if unknown:
-            raise ConfigError(f"{yaml_path}: unknown training config keys {unknown}; "
-                              f"known: {sorted(_FIELDS)}")
-        values.update({k: _coerce(k, v, str(yaml_path)) for k, v in file_values.items()})
+        values = _merge(values, _nest(file_values, str(yaml_path)))
         source += f" + {yaml_path}"
     if overrides:
-        values.update(overrides)
         source += " + flags"
-    return from_dict(values, source)
+        values = _merge(values, _nest(overrides, source))
+    return _build(values, source)
 
 
 def profiles_yaml() -> str:
@@ -374,6 +483,8 @@ def profiles_yaml() -> str:
               "# structpose_ros/training/config.py (PROFILES), the source of truth:\n"
               "#   structpose train --write-profiles config/train_profiles.yaml\n"
               "# A file passed with --config holds any subset of these fields (plus an optional\n"
-              "# `profile: NAME` to start from); flags override both.\n")
+              "# `profile: NAME` to start from); flags override both. The fields of `model` and\n"
+              "# `solver` may also be given by their flat keys, the names of their flags\n"
+              "# (`input_width: 160`, `solver: kabsch`, `solver_iterations: 5`).\n")
     body = {name: profile(name).to_dict() for name in PROFILES}
     return header + yaml.safe_dump(body, sort_keys=False)

@@ -40,7 +40,6 @@ from tqdm import tqdm
 from structpose_ros.core.camera import CameraModel
 from structpose_ros.core.geometry import rotation_error_deg
 from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
-from structpose_ros.model.config import ModelConfig
 from structpose_ros.model.network import (
     NetworkOutput,
     StructPoseNet,
@@ -49,7 +48,7 @@ from structpose_ros.model.network import (
 )
 from structpose_ros.model.precision import PrecisionError, autocast, resolve_precision
 from structpose_ros.model.solver import KABSCH
-from structpose_ros.training.config import TrainConfig, from_dict
+from structpose_ros.training.config import ConfigError, TrainConfig, from_dict
 from structpose_ros.training.dataset import (
     GeometryDataset,
     TrainingData,
@@ -68,7 +67,8 @@ from structpose_ros.training.losses import geometry_loss, pose_loss
 
 STATE_FORMAT = "structpose_ros.training_state"
 _CKPT_RE = re.compile(r"^stage([12])-epoch(\d{4})\.pt$")
-#: Settings that may differ between a run and its ``--resume`` (they do not change results).
+#: Settings that may differ between a run and its ``--resume`` (they do not change results),
+#: by flat key (:data:`~structpose_ros.training.config.FLAT_KEYS`), as the check compares them.
 RESUMABLE_CHANGES = ("workers", "keep_checkpoints")
 #: Settings that only stage 2 reads: they may also differ when resuming from a complete
 #: stage 1 (trying pose-stage settings on one geometry stage).
@@ -240,11 +240,11 @@ class Trainer:
             raise TrainingError(f"batch_size {config.batch_size} (the global batch) does not "
                                 f"split into {self.world.size} equal shares, one per rank")
         self.ckpt_dir = self.out_dir / "checkpoints"
-        self.solver = config.solver_config()
+        self.solver = config.solver
         self.stage2_solver = self.solver if config.stage2_through_solver else KABSCH
         assert data.K_input is not None
-        self.camera = CameraModel(K=data.K_input, width=config.input_width,
-                                  height=config.input_height)
+        self.camera = CameraModel(K=data.K_input, width=config.model.input_width,
+                                  height=config.model.input_height)
         try:
             self.precision, why = resolve_precision(config.precision, self.device)
         except PrecisionError as err:
@@ -259,10 +259,7 @@ class Trainer:
         """The seeded, initialised network with the data's scene statistics."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        net = StructPoseNet(ModelConfig(input_width=cfg.input_width,
-                                        input_height=cfg.input_height,
-                                        scene_kernel=cfg.scene_kernel,
-                                        padding_mode=cfg.padding_mode))
+        net = StructPoseNet(cfg.model)
         if cfg.backbone_weights:
             load_backbone_weights(net, cfg.backbone_weights)
             self.log(f"backbone initialised from {cfg.backbone_weights}")
@@ -358,16 +355,20 @@ class Trainer:
         state = ckpt.extra.get("training")
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise TrainingError(f"{path}: not a training checkpoint (no training state)")
-        saved = from_dict(state["config"], str(path))
+        try:   # nested (this version) or flat (checkpoints written before the nesting)
+            saved = from_dict(state["config"], f"{path}: training config")
+        except ConfigError as err:
+            raise TrainingError(str(err)) from None
         free = RESUMABLE_CHANGES + (STAGE2_FIELDS if state["stage"] == 1
                                     and state["stage_complete"] else ())
-        diff = [k for k, v in saved.to_dict().items()
-                if self.config.to_dict()[k] != v and k not in free]
+        # Field by field under the flat keys (the flags' names): input_width, solver, ...
+        then, now = saved.to_flat_dict(), self.config.to_flat_dict()
+        diff = [k for k, v in then.items() if now[k] != v and k not in free]
         if diff:
             raise TrainingError(
                 f"{path}: was trained with different settings: "
-                + ", ".join(f"{k}={saved.to_dict()[k]!r} (now {self.config.to_dict()[k]!r})"
-                            for k in diff) + "; resume with the original settings")
+                + ", ".join(f"{k}={then[k]!r} (now {now[k]!r})" for k in diff)
+                + "; resume with the original settings")
         if state["data"] != self.data.fingerprint:
             raise TrainingError(f"{path}: was trained on different data ({state['data']}; now "
                                 f"{self.data.fingerprint})")
@@ -380,19 +381,22 @@ class Trainer:
 
     # ----------------------------------------------------------------------------- loop
     def _open(self, resume: bool) -> None:
-        """Rank 0 checks OUT_DIR and writes config.yaml; every rank learns the verdict."""
+        """Rank 0 checks OUT_DIR; every rank learns the verdict."""
         problem = None
         if self.world.main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             if not resume and self._checkpoints():
                 problem = (f"{self.ckpt_dir} already holds checkpoints: use --resume to "
                            "continue that run, or another OUT_DIR")
-            else:
-                (self.out_dir / "config.yaml").write_text(
-                    yaml.safe_dump(self.config.to_dict(), sort_keys=False))
         problem = broadcast_object(self.world, problem)
         if problem:
             raise TrainingError(problem)
+
+    def _write_config(self) -> None:
+        """OUT_DIR/config.yaml (after a resume's check: a refused resume leaves the run's)."""
+        if self.world.main:
+            (self.out_dir / "config.yaml").write_text(
+                yaml.safe_dump(self.config.to_dict(), sort_keys=False))
 
     def run(self, resume: bool = False) -> TrainResult:
         """Train both stages (or continue with ``resume``); returns the output paths."""
@@ -406,6 +410,7 @@ class Trainer:
             # several GPUs or machines").
             net = cast(StructPoseNet, torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
         state = self._resume_state(net) if resume else None
+        self._write_config()
         if state is not None and main:
             for name in ("steps.csv", "epochs.csv"):
                 _truncate_csv(self.out_dir / name, state["stage"], state["epochs_done"])
