@@ -3,12 +3,16 @@
 A bag is an ``.mcap`` or ``.db3`` file, or a rosbag2 folder (its ``metadata.yaml`` lists the
 files; without one, its ``*.mcap`` / ``*.db3`` files in name order). :func:`iter_messages`
 streams ``(topic, schema_name, log_time_ns, message)``; :func:`iter_raw` the CDR bytes, for
-playback; :func:`bag_topics` lists the topics. MCAP files are read by a streaming reader that
-checks chunk, data-section and summary CRCs and needs no index, so a truncated file or one
-whose summary is damaged still gives every message before the damage; messages are decoded
-with the bag's own ``ros2msg`` schemas. sqlite3 files are read through rosbags and decoded
-with its Jazzy typestore (plus the definitions the bag stores). In both, the valid prefix
-of a damaged file comes first, then :class:`BagError` saying where and how far reading got.
+playback; :func:`bag_topics` lists the topics (from the index), :func:`readable_topics` also
+those of a damaged bag's readable part. A bag file that is empty or no regular file (a
+device, a pipe) is refused, naming what it is, before anything reads it. MCAP files are
+read by a streaming reader that checks chunk, data-section and summary CRCs and needs no
+index, so a truncated file or one whose summary is damaged still gives every message before
+the damage; messages are decoded with the bag's own ``ros2msg`` schemas. sqlite3 files are
+read through rosbags and decoded with its Jazzy typestore (plus the definitions the bag
+stores); one rosbags cannot open (cut, broken pages) is read with sqlite directly: every row
+before the damage, wherever the file was cut, in timestamp order. In both, the valid prefix
+of a damaged file comes first, then :class:`DamagedBag` saying where and how far it got.
 Frames (image + camera info + depth + pose) are paired in :mod:`structpose_ros.bag.frames`.
 Times are integer nanoseconds (header stamps and log times).
 """
@@ -18,9 +22,11 @@ from __future__ import annotations
 import io
 import logging
 import os
+import stat
 import struct
 import zlib
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -43,8 +49,16 @@ log = logging.getLogger(__name__)
 #: File endings of the two rosbag2 storages.
 STORAGES = {".mcap": "mcap", ".db3": "sqlite3"}
 
+try:  # a damaged zstd chunk fails to decompress before its CRC can be checked
+    from zstandard import ZstdError as _ZstdError
+except ImportError:  # pragma: no cover - zstandard comes with mcap's zstd support
+    class _ZstdError(Exception):  # type: ignore[no-redef]
+        """Never raised: zstandard is not installed."""
+
+#: What reading a damaged MCAP file raises (MemoryError: a damaged size field, e.g. a chunk's
+#: uncompressed size, asks the decompressor for an impossible buffer).
 _READ_ERRORS = (McapError, struct.error, ValueError, UnicodeDecodeError, RuntimeError, KeyError,
-                IndexError, OverflowError, EOFError)
+                IndexError, OverflowError, EOFError, MemoryError, _ZstdError)
 
 
 class BagError(RuntimeError):
@@ -76,6 +90,8 @@ def _summary_crc_ok(f: Any, size: int) -> bool:
     opcode, _, summary_start, _, crc = struct.unpack("<BQQQI", record)
     if opcode != 0x02 or crc == 0 or summary_start == 0:
         return opcode == 0x02
+    if not 8 <= summary_start <= size - 8 - 29:  # a damaged footer points outside the file
+        return False
     f.seek(summary_start)
     covered = f.read(size - 8 - 29 - summary_start) + record[:25]
     return zlib.crc32(covered) == crc
@@ -85,6 +101,35 @@ def _storage(path: Path) -> str:
     if path.suffix not in STORAGES:
         raise BagError(f"{path}: not a rosbag2 storage file (.mcap or .db3)")
     return STORAGES[path.suffix]
+
+
+def _file_kind(mode: int) -> str:
+    """What a file that is not a regular file is, in words."""
+    kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+             (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a named pipe (FIFO)"),
+             (stat.S_ISSOCK, "a socket"))
+    return next((text for test, text in kinds if test(mode)), "a special file")
+
+
+def _check_file(path: Path, listed_in: Path | None = None) -> None:
+    """BagError unless ``path`` is a non-empty regular file (a storage file of a bag).
+
+    The message says what the file is instead: missing, a device, pipe or socket (reading
+    one could block or never end), or empty (a bag with no messages: nothing was recorded
+    into it, or it was cut to nothing).
+    """
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        where = f" (listed in {listed_in})" if listed_in else ""
+        raise BagError(f"{path}: no such bag file{where}") from None
+    except OSError as err:
+        raise BagError(f"{path}: cannot read the bag file ({err.strerror or err})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise BagError(f"{path}: {_file_kind(info.st_mode)}, not a bag file")
+    if info.st_size == 0:
+        raise BagError(f"{path}: empty file (0 bytes): the bag has no messages (nothing was "
+                       "recorded into it, or it was cut to nothing)")
 
 
 def bag_files(path: str | os.PathLike) -> list[Path]:
@@ -98,6 +143,7 @@ def bag_files(path: str | os.PathLike) -> list[Path]:
     if not path.exists():
         raise BagError(f"{path}: no such bag (file or rosbag2 folder)")
     if not path.is_dir():
+        _check_file(path)
         _storage(path)
         return [path]
     meta = path / "metadata.yaml"
@@ -112,6 +158,8 @@ def bag_files(path: str | os.PathLike) -> list[Path]:
     if not files or any(f.suffix not in STORAGES for f in files):
         raise BagError(f"{path}: a rosbag2 folder with .mcap or .db3 files was expected, "
                        f"found {[f.name for f in files]}")
+    for file in files:
+        _check_file(file, meta if meta.is_file() else None)
     return files
 
 
@@ -122,7 +170,10 @@ def find_bags(path: str | os.PathLike) -> list[Path]:
     (its ``.mcap`` / ``.db3`` files and rosbag2 sub-folders, sorted by name).
     """
     path = Path(path)
-    if path.is_file():
+    if not path.exists():
+        raise BagError(f"{path}: no such scene folder or bag (file or folder)")
+    if not path.is_dir():
+        _check_file(path)
         _storage(path)
         return [path]
     if path.is_dir() and (path / "metadata.yaml").is_file():
@@ -204,6 +255,73 @@ def topics_present(path: str | os.PathLike) -> dict[str, TopicInfo] | None:
         return {t.name: t for t in bag_topics(path)}
     except BagError:
         return None
+
+
+def readable_topics(path: str | os.PathLike) -> tuple[list[TopicInfo], str | None]:
+    """The topics of a bag as far as it reads, damaged or not: ``(topics, damage)``.
+
+    A file whose index is whole (an MCAP summary whose CRC checks, a sqlite3 file rosbags
+    opens) gives its topics from there, like :func:`bag_topics`. Otherwise (a cut file, a
+    damaged summary or footer, broken pages) its readable messages are streamed and the
+    topics and counts are those before the damage; ``damage`` is then the
+    :class:`DamagedBag` text (None when no damage was found). Files after a damaged one are
+    not read, as no reader gets past it. BagError for what is no bag at all.
+    """
+    counts: dict[str, tuple[str, int]] = {}
+    damage = None
+    for file in bag_files(path):
+        found, damage = _readable_file_topics(file)
+        for t in found:
+            kind, n = counts.get(t.name, (t.type, 0))
+            counts[t.name] = (kind, n + t.count)
+        if damage is not None:
+            break
+    return [TopicInfo(name, kind, n) for name, (kind, n) in counts.items()], damage
+
+
+def _mcap_summary_whole(path: Path) -> bool:
+    """Whether an MCAP file ends in a footer whose summary (if any) passes its CRC."""
+    size = path.stat().st_size
+    try:
+        with open(path, "rb") as f:
+            return size >= 8 + 29 + 8 and _summary_crc_ok(f, size)
+    except (struct.error, OSError, ValueError, OverflowError):
+        return False
+
+
+def _readable_file_topics(path: Path) -> tuple[list[TopicInfo], str | None]:
+    if _storage(path) == "sqlite3":
+        try:
+            return _sqlite_topics(path), None
+        except BagError:
+            pass
+        counts: Counter[tuple[str, str]] = Counter()
+        try:
+            for m in _iter_sqlite(path, None, decode=False):
+                counts[m.topic, m.schema_name] += 1
+        except DamagedBag as err:
+            return [TopicInfo(t, kind, n) for (t, kind), n in counts.items()], str(err)
+        return [TopicInfo(t, kind, n) for (t, kind), n in counts.items()], None
+    if _mcap_summary_whole(path):
+        try:
+            return _mcap_topics(path), None
+        except BagError:
+            pass
+    decoder = _RecordDecoder(path, None, decode=False)
+    by_topic: Counter[str] = Counter()
+    damage = None
+    try:
+        for m in _iter_mcap(path, None, decode=False, decoder=decoder):
+            by_topic[m.topic] += 1
+    except DamagedBag as err:
+        damage = str(err)
+    out: dict[str, TopicInfo] = {}
+    for _, channel in sorted(decoder.channels.items()):
+        schema = decoder.schemas.get(channel.schema_id)
+        if channel.message_encoding == "cdr" and schema is not None:
+            out.setdefault(channel.topic, TopicInfo(channel.topic, schema.name,
+                                                    by_topic[channel.topic]))
+    return list(out.values()), damage
 
 
 def iter_raw(path: str | os.PathLike, topics: set[str] | None = None
@@ -332,10 +450,14 @@ def _salvage_chunk(f: Any, offset: int, size: int) -> list[Any]:
     return records
 
 
-def _iter_mcap(path: Path, wanted: set[str] | None, decode: bool) -> Iterator[BagMessage]:
-    """The messages of one MCAP file, streamed (no index needed), CRCs checked."""
+def _iter_mcap(path: Path, wanted: set[str] | None, decode: bool,
+               decoder: _RecordDecoder | None = None) -> Iterator[BagMessage]:
+    """The messages of one MCAP file, streamed (no index needed), CRCs checked.
+
+    ``decoder``: the one to use (its schemas and channels can be looked at afterwards).
+    """
     size = path.stat().st_size
-    decoder = _RecordDecoder(path, wanted, decode)
+    decoder = decoder or _RecordDecoder(path, wanted, decode)
     count, offset, footer = 0, 0, None
 
     def fail(what: str) -> DamagedBag:
@@ -409,60 +531,157 @@ def _iter_sqlite(path: Path, wanted: set[str] | None, decode: bool) -> Iterator[
 
 def _recover_sqlite(path: Path, wanted: set[str] | None, decode: bool, why: str
                     ) -> Iterator[BagMessage]:
-    """The rows of a damaged sqlite3 file before the damage, in insertion order.
+    """The rows of a damaged sqlite3 file before the damage, in timestamp order.
 
     rosbags cannot open a file whose pages are cut or broken. A copy of its whole pages,
     with the page count in its header set to match (a cut file holds fewer than it says),
-    lets sqlite read the ``topics`` table and the ``messages`` rows up to the first broken
-    page. The file is then reported damaged (:class:`DamagedBag`), after the rows read.
+    lets sqlite read the ``topics`` table and the ``messages`` rows: see
+    :func:`_rows_before_damage`. The file is then reported damaged (:class:`DamagedBag`),
+    after the rows read.
     """
     import tempfile
 
-    data = path.read_bytes()
-    if len(data) < 100 or not data.startswith(b"SQLite format 3\0"):
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if len(head) < 100 or not head.startswith(b"SQLite format 3\0"):
         raise BagError(why)
-    page = int.from_bytes(data[16:18], "big")
+    page = int.from_bytes(head[16:18], "big")
     page = 65536 if page == 1 else max(page, 512)
-    pages = len(data) // page
-    fixed = bytearray(data[: pages * page])
-    fixed[28:32] = pages.to_bytes(4, "big")
+    pages = path.stat().st_size // page
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / path.name
-        copy.write_bytes(bytes(fixed))
+        with open(path, "rb") as src, open(copy, "wb") as dst:
+            left = pages * page
+            while left > 0:  # streamed: a bag can be larger than memory
+                block = src.read(min(left, 1 << 20))
+                if not block:
+                    break
+                dst.write(block)
+                left -= len(block)
+            dst.seek(28)
+            dst.write(pages.to_bytes(4, "big"))
         yield from _rows_before_damage(path, copy, wanted, decode, why)
+
+
+def _row_keys(db: Any) -> tuple[list[tuple[int, int, int]], str | None]:
+    """``(rowid, topic_id, timestamp)`` of the rows the table scan reaches, in rowid order.
+
+    The scan reads only the start of each row (its table page, not the overflow pages that
+    hold the rest of a large message) and stops at the first page it cannot read; the
+    second value is sqlite's error then (None: the scan reached the end). Rows come in
+    batches; near the damage one at a time, as Python's cursor reads a row ahead and drops
+    the row it has when that read fails.
+    """
+    import sqlite3
+
+    keys: list[tuple[int, int, int]] = []
+    last, batch = -(2**63), 512
+    while True:
+        try:  # execute() reads the first row already: it is inside the recovery too
+            rows = db.execute("SELECT id, topic_id, timestamp FROM messages WHERE id > ? "
+                              "ORDER BY id LIMIT ?", (last, batch)).fetchall()
+            if not rows:
+                return keys, None
+            bad = next((r for r in rows if not all(isinstance(v, int) for v in r)), None)
+            if bad is not None:  # a damaged row whose columns are no longer integers
+                raise ValueError(f"row {bad[0]!r} has non-integer topic_id or timestamp")
+        except (sqlite3.Error, ValueError) as err:
+            if batch > 1:
+                batch = 1
+                continue
+            return keys, str(err)
+        keys += [(rowid, topic_id, stamp) for rowid, topic_id, stamp in rows]
+        last = keys[-1][0]
+
+
+class _WholeRows:
+    """The whole rows of a damaged ``messages`` table: ``(rowid, topic_id, stamp, bytes)``.
+
+    Rows are checked in rowid (insertion) order up to the first one that cannot be read
+    whole: its table page, or one of the overflow pages that hold the rest of a large
+    message, is missing or broken. Those rows whose ``topic_id`` is wanted come in timestamp
+    order (rowid for equal stamps), as an intact file gives them. After an iteration,
+    ``whole`` is how many rows were whole and ``damage`` sqlite's error where they ended.
+    """
+
+    def __init__(self, db: Any, want: Callable[[int], bool]) -> None:
+        self.db, self.want = db, want
+        self.whole = 0
+        self.damage: str | None = None
+
+    def data(self, rowid: int) -> bytes | None:
+        """The row's message bytes; None when a page of it is missing or broken."""
+        import sqlite3
+
+        try:
+            row = self.db.execute("SELECT data FROM messages WHERE id = ?", (rowid,)).fetchone()
+        except sqlite3.Error as err:
+            self.damage = str(err)
+            return None
+        if row is None or not isinstance(row[0], bytes):
+            self.damage = f"row {rowid} has no message bytes"
+            return None
+        return bytes(row[0])
+
+    def __iter__(self) -> Iterator[tuple[int, int, int, bytes]]:
+        keys, self.damage = _row_keys(self.db)
+        self.whole = len(keys)
+        if all(a[2] <= b[2] for a, b in zip(keys, keys[1:])):  # the usual case: one pass
+            for i, (rowid, topic_id, stamp) in enumerate(keys):
+                raw = self.data(rowid)
+                if raw is None:
+                    self.whole = i
+                    return
+                if self.want(topic_id):
+                    yield rowid, topic_id, stamp, raw
+            return
+        # rows inserted out of stamp order: find the whole ones, then give them sorted
+        self.whole = next((i for i, key in enumerate(keys) if self.data(key[0]) is None),
+                          len(keys))
+        for rowid, topic_id, stamp in sorted(keys[:self.whole], key=lambda k: (k[2], k[0])):
+            if self.want(topic_id):
+                raw = self.data(rowid)
+                if raw is None:  # read whole a moment ago: the file changed under us
+                    return
+                yield rowid, topic_id, stamp, raw
 
 
 def _rows_before_damage(path: Path, copy: Path, wanted: set[str] | None, decode: bool,
                         why: str) -> Iterator[BagMessage]:
+    """The whole rows (:class:`_WholeRows`) of the page-count fixed ``copy`` of ``path``.
+
+    Then :class:`DamagedBag`. sqlite writes a table's pages after the rows' overflow pages
+    (a page split moves rows to new pages), so a cut in the first part of a small bag can
+    leave no whole row at all: then nothing comes before the DamagedBag.
+    """
     import sqlite3
 
     count = 0
     db = sqlite3.connect(f"file:{copy}?mode=ro&immutable=1", uri=True)
     try:
         try:
-            topics = {tid: (name, kind) for tid, name, kind in
+            topics = {int(tid): (str(name), str(kind)) for tid, name, kind in
                       db.execute("SELECT id, name, type FROM topics")}
-        except sqlite3.Error:
+        except (sqlite3.Error, ValueError, TypeError):
             raise BagError(why) from None
-        rows = db.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id")
-        while True:
-            try:
-                row = next(rows)
-            except StopIteration:
-                break
-            except sqlite3.Error as err:
-                raise DamagedBag(f"{path}: damaged sqlite3 file ({err}) after {count} "
-                                 "messages") from None
-            topic, kind = topics.get(row[0], ("", ""))
-            if not topic or (wanted is not None and topic not in wanted):
-                continue
-            msg: Any = bytes(row[2])
+        rows = _WholeRows(db, lambda tid: tid in topics and (
+            wanted is None or topics[tid][0] in wanted))
+        for rowid, topic_id, stamp, raw in rows:
+            topic, kind = topics[topic_id]
+            msg: Any = raw
             if decode and kind in schemas.TYPESTORE.fielddefs:
-                msg = schemas.decode(msg, kind)
-            yield BagMessage(topic, kind, int(row[1]), msg)
+                try:
+                    msg = schemas.decode(raw, kind)
+                except Exception as err:  # noqa: BLE001 - any CDR error: a damaged row
+                    raise DamagedBag(f"{path}: damaged sqlite3 data: row {rowid} ({topic}) "
+                                     f"does not decode as {kind} ({type(err).__name__}: "
+                                     f"{err}) after {count} messages") from None
+            yield BagMessage(topic, kind, stamp, msg)
             count += 1
-        raise DamagedBag(f"{path}: damaged sqlite3 file ({why.split(': ', 1)[-1]}); read "
-                         f"{count} messages with sqlite directly")
+        detail = rows.damage or why.split(": ", 1)[-1]
+        raise DamagedBag(f"{path}: damaged sqlite3 file ({detail}) after {count} messages "
+                         f"(the {rows.whole} rows before the first broken page, read with "
+                         "sqlite directly)")
     finally:
         db.close()
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -149,10 +150,20 @@ def atomic_save(payload: dict[str, Any], path: str | Path) -> Path:
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Read and validate a checkpoint; any problem is a :class:`CheckpointError`."""
     path = Path(path)
-    if path.is_dir():
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} does not exist") from None
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read the checkpoint "
+                              f"({exc.strerror or exc})") from None
+    if stat.S_ISDIR(info.st_mode):
         raise CheckpointError(f"{path}: is a directory, not a checkpoint file (model.pt)")
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
+    if not stat.S_ISREG(info.st_mode):  # reading a device or pipe may never end
+        raise CheckpointError(f"{path}: is {_file_kind(info.st_mode)}, not a checkpoint file "
+                              "(a regular file was expected)")
+    if info.st_size == 0:
+        raise CheckpointError(f"{path}: empty file (0 bytes), not a checkpoint")
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -162,6 +173,13 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}"
                               f"{': ' + detail if detail else ''})") from None
     return _parse(raw, path)
+
+
+def _file_kind(mode: int) -> str:
+    """What a file that is neither a directory nor a regular file is, in words."""
+    kinds = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+             (stat.S_ISFIFO, "a named pipe (FIFO)"), (stat.S_ISSOCK, "a socket"))
+    return next((text for test, text in kinds if test(mode)), "a special file")
 
 
 def _refusal(text: str) -> str:

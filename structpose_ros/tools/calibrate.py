@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from structpose_ros.bag.frames import FrameReport
-from structpose_ros.core.covariance import CHECKPOINT_KEY, CovarianceScale
+from structpose_ros.core.covariance import CovarianceScale
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
 from structpose_ros.evaluation.calibration import (
     CHECK_COVERAGE,
@@ -27,6 +27,7 @@ from structpose_ros.evaluation.calibration import (
 )
 from structpose_ros.evaluation.replay import Predictor
 from structpose_ros.model.config import SOLVERS
+from structpose_ros.model.covariance_scale import CHECKPOINT_KEY
 from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 
 
@@ -41,11 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--solver", choices=("", *SOLVERS), default="",
                         help="pose solver to calibrate (default: the checkpoint's); the "
                              "factors are stored for that solver")
+    # argparse formats help with %: a literal % is written %% (each .0% below gets one more)
     parser.add_argument("--write", action="store_true",
                         help="store the factors in the checkpoint's extra.covariance_scale "
                              f"(only when at least {MIN_CHECK_FRAMES} check frames hold "
-                             f"{CHECK_COVERAGE[0]:.0%}-{CHECK_COVERAGE[1]:.0%} inside the 95% "
-                             "ellipsoid)")
+                             f"{CHECK_COVERAGE[0]:.0%}%-{CHECK_COVERAGE[1]:.0%}% inside the "
+                             "95%% ellipsoid)")
     add_bag_arguments(parser)
 
 

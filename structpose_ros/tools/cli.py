@@ -4,11 +4,17 @@ Each subcommand lives in its own module of :mod:`structpose_ros.tools` exposing
 ``add_arguments(parser)`` and ``run(args) -> int``; modules are imported only when their
 subcommand runs, so ``structpose --help`` stays fast (no torch import), and the process
 environment is prepared before any of them loads torch.
+
+Errors: a subcommand reports the errors of its input itself, in one line. What still
+reaches :func:`main` is sorted by :func:`expected_error`: an error of the input or of the
+file system (a missing file, an unwritable output folder, a damaged bag) is one line naming
+the file, field or value, exit status 1; anything else is a bug, "an unexpected error".
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -49,6 +55,29 @@ COMMANDS: dict[str, tuple[str, str]] = {
                   "inference and training speed per precision on one GPU (torch, numpy, "
                   "OpenCV only)"),
 }
+
+
+#: The package whose own exception classes are expected errors (raised for unusable input).
+_PACKAGE = "structpose_ros"
+
+
+def expected_error(err: BaseException) -> str | None:
+    """The one-line message of an expected error; None for a bug (an unexpected error).
+
+    Expected: the project's own errors (BagError, CheckpointError, SourceError, ConfigError,
+    ...: raised for input that cannot be used, their text names the file, field or value)
+    and the file system's (OSError: a missing file, a folder that cannot be written, a full
+    disk), named with the file(s) they are about.
+    """
+    if isinstance(err, OSError):
+        names = [os.fsdecode(n) for n in (err.filename, err.filename2) if n is not None]
+        reason = err.strerror or str(err) or type(err).__name__
+        if err.errno == errno.ENOTDIR:
+            reason += " (a part of the path is a file, not a folder)"
+        return f"{' -> '.join(names)}: {reason}" if names else reason
+    if any(c.__module__.split(".")[0] == _PACKAGE for c in type(err).__mro__):
+        return str(err) or type(err).__name__
+    return None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -101,6 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # noqa: BLE001 - the last line of defence: one line, no traceback
         if os.environ.get(DEBUG_VARIABLE):
             raise
+        expected = expected_error(err)
+        if expected is not None:
+            print(f"structpose {name}: {expected}", file=sys.stderr)
+            return 1
         print(f"structpose {name}: {type(err).__name__}: {err} (an unexpected error; set "
               f"{DEBUG_VARIABLE}=1 for the traceback)", file=sys.stderr)
         return 1

@@ -57,9 +57,9 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
                     device: str = "cpu", pnp_threshold_px: float = 0.0, solver: str = "",
                     measured_depth: bool = False) -> Estimator:
     """The estimator a checkpoint and the flags describe."""
-    from structpose_ros.baselines.pnp import PnPConfig
+    from structpose_ros.baselines.pnp import PnPConfig, PnPEstimator
     from structpose_ros.baselines.posenet import PoseNetEstimator, is_posenet_checkpoint
-    from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
+    from structpose_ros.evaluation.estimators import StructposeEstimator
 
     if measured_depth and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
         raise ValueError("--measured-depth applies to structpose checkpoints with --method "
@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from structpose_ros.model.checkpoint import CheckpointError
     from structpose_ros.training.sources import FrameSource, SourceError
 
+    source: FrameSource | None = None
     try:
         estimator = build_estimator(args.checkpoint, args.method, args.uniform_weights,
                                     args.device, args.pnp_threshold_px, args.solver,
@@ -106,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
                            / f"eval-{args.source.resolve().stem}{variant}")
         paths = write_outputs(result, out, examples=args.examples)
     except (CheckpointError, SourceError, DatasetError, BagError, ValueError) as err:
+        if source is not None:  # what reading found: the damage, the frames dropped and why
+            print("\n".join(source.report_lines()), file=sys.stderr)
         print(f"structpose evaluate: {err}", file=sys.stderr)
         return 1
     print(format_summary(result.summary))

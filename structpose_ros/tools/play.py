@@ -9,7 +9,11 @@ type is not installed here are skipped, named and counted. Message ``i`` goes ou
 ``start + (t_i - t_0) / rate`` of the wall clock, ``t`` being log times; a publisher that
 falls behind sends at once and never skips. ``--clock`` also publishes ``/clock``
 (rosgraph_msgs/Clock) with the bag time. MCAP chunks are CRC-checked before any of their
-messages is sent: a damaged chunk ends playback with an error naming the file and offset.
+messages is sent. A damaged bag is read as every other command reads it
+(:func:`~structpose_ros.bag.reader.readable_topics`, :class:`Playback`): a cut file, one with
+a damaged summary or footer, a bad chunk or broken sqlite3 pages plays every message before
+the damage, then the damage is reported in one line naming the file and where it is, and
+the exit status is 1.
 """
 
 from __future__ import annotations
@@ -18,11 +22,18 @@ import argparse
 import importlib
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from structpose_ros.bag.reader import BagError, TopicInfo, bag_topics, iter_raw
+from structpose_ros.bag.reader import (
+    BagError,
+    DamagedBag,
+    TopicInfo,
+    iter_raw,
+    readable_topics,
+)
 from structpose_ros.msgs import topics as tp
 from structpose_ros.msgs.stamps import fill_stamp
 
@@ -65,18 +76,66 @@ class PlayStats:
     #: Topics not played because their message type is not installed here: topic -> (type,
     #: messages).
     skipped: dict[str, tuple[str, int]] = field(default_factory=dict)
+    #: Where the bag broke off (the reader's text naming the file and offset); None when it
+    #: was read to its end.
+    damage: str | None = None
+
+
+class Playback:
+    """What play sends, without ROS: ``(log_time_ns, topic, CDR bytes)`` in file order.
+
+    The messages on ``topics`` (None: all), every one before any damage; iterating again
+    starts over. After an iteration ``damage`` is the :class:`DamagedBag` text where the
+    bag broke off (None: read to its end).
+    """
+
+    def __init__(self, path: str | Path, topics: set[str] | None = None) -> None:
+        self.path, self.topics = Path(path), topics
+        self.damage: str | None = None
+
+    def __iter__(self) -> Iterator[tuple[int, str, bytes]]:
+        self.damage = None
+        try:
+            yield from iter_raw(self.path, self.topics)
+        except DamagedBag as err:
+            self.damage = str(err)
+
+
+def choose_topics(path: str | Path, topics: list[str] | None = None,
+                  found: tuple[list[TopicInfo], str | None] | None = None
+                  ) -> tuple[list[TopicInfo], dict[str, tuple[str, int]]]:
+    """The topics play publishes (types installed here) and those skipped (type, count).
+
+    From the bag's index when it is whole, else from its readable part
+    (:func:`~structpose_ros.bag.reader.readable_topics`; ``found``: its answer, when the
+    caller has it). ``topics``: only these (each must be in the bag, its type installed).
+    """
+    path = Path(path)
+    available, _ = readable_topics(path) if found is None else found
+    chosen = [t for t in available if topics is None or t.name in topics]
+    missing = sorted(set(topics or []) - {t.name for t in available})
+    if missing:
+        raise PlayError(f"{path}: no topic {missing}; it has {[t.name for t in available]}")
+    if not chosen:
+        raise PlayError(f"{path}: no CDR topics to play")
+    classes, skipped = _installed(chosen, topics is not None)
+    return [t for t in chosen if t.name in classes], skipped
 
 
 def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
          loop: bool = False, topics: list[str] | None = None,
          wait_for: list[str] | None = None, wait_timeout: float = 30.0,
-         progress: bool = True, node: Any = None) -> PlayStats:
+         progress: bool = True, node: Any = None,
+         found: tuple[list[TopicInfo], str | None] | None = None) -> PlayStats:
     """Publish the bag; returns when it is done (never with ``loop`` unless interrupted).
 
     ``wait_for``: topics that must each have a subscriber before playback starts (e.g. the
     image topic of a relocalize node just started), waited for up to ``wait_timeout`` s.
     ``node``: an rclpy node to publish from (default: one created and destroyed here; rclpy
-    must be initialised).
+    must be initialised). ``found``: the bag's
+    :func:`~structpose_ros.bag.reader.readable_topics`, when the caller has them. A damaged
+    bag plays the messages before the damage (each loop again), and ``damage`` of the
+    result says where it broke off; with ``loop`` that is also printed once, when first met.
     """
     import rclpy
     from rosgraph_msgs.msg import Clock
@@ -87,15 +146,8 @@ def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
     if not rate > 0:
         raise PlayError(f"--rate must be > 0, got {rate}")
     path = Path(path)
-    available = bag_topics(path)
-    chosen = [t for t in available if topics is None or t.name in topics]
-    missing = sorted(set(topics or []) - {t.name for t in available})
-    if missing:
-        raise PlayError(f"{path}: no topic {missing}; it has {[t.name for t in available]}")
-    if not chosen:
-        raise PlayError(f"{path}: no CDR topics to play")
-    classes, skipped = _installed(chosen, topics is not None)
-    chosen = [t for t in chosen if t.name in classes]
+    chosen, skipped = choose_topics(path, topics, found)
+    classes = {t.name: message_class(t.type) for t in chosen}
     own = node is None
     node = node or rclpy.create_node("structpose_player")
     qos = RELIABLE_10
@@ -107,7 +159,8 @@ def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
         total = sum(t.count for t in chosen)
         sent = dict.fromkeys(pubs, 0)
         loops, max_lag = 0, 0.0
-        names = set(pubs)
+        playback = Playback(path, set(pubs))
+        damage = None
         while True:
             loops += 1
             bar = tqdm(total=total, desc=f"play {path.name}" + (f" (loop {loops})"
@@ -115,7 +168,7 @@ def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
             start = time.monotonic()
             first = None
             next_clock = 0.0
-            for log_time, topic, data in iter_raw(path, names):
+            for log_time, topic, data in playback:
                 first = log_time if first is None else first
                 due = schedule_s(log_time, first, rate)
                 while True:
@@ -134,10 +187,15 @@ def play(path: str | Path, rate: float = 1.0, clock_hz: float | None = None,
                 sent[topic] += 1
                 bar.update(1)
             bar.close()
+            if playback.damage is not None and damage is None:
+                damage = playback.damage
+                if loop:
+                    print(f"structpose play: {damage}; looping over the messages before it",
+                          file=sys.stderr)
             if not loop:
                 break
         _wait_for_acks(pubs.values(), ACK_TIMEOUT_S)
-        return PlayStats(sent, loops, max_lag, skipped)
+        return PlayStats(sent, loops, max_lag, skipped, damage)
     finally:
         if own:
             node.destroy_node()
@@ -220,16 +278,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Play the bag; 0 when done, 1 for an unplayable bag, 130 when interrupted."""
+    """Play the bag; 0 when done, 1 for an unplayable or damaged one, 130 when interrupted.
+
+    A damaged bag plays the messages before the damage; the last line then names the file
+    and where it broke off.
+    """
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init()
     try:
-        for t in bag_topics(args.bag):
+        found = readable_topics(args.bag)
+        for t in found[0]:
             print(f"  {t.name:<40} {t.type:<36} {t.count} messages", file=sys.stderr)
         stats = play(args.bag, args.rate, args.clock, args.loop, args.topics, args.wait_for,
-                     args.wait_timeout, progress=not args.quiet)
+                     args.wait_timeout, progress=not args.quiet, found=found)
         print(f"played {sum(stats.sent.values())} messages "
               f"({', '.join(f'{k}: {v}' for k, v in stats.sent.items())}); at most "
               f"{stats.max_lag_s * 1e3:.1f} ms behind schedule", file=sys.stderr)
@@ -238,6 +301,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{len(stats.skipped)} topics whose message types are not installed here: "
                   + ", ".join(f"{k} ({kind}, {n} messages)"
                               for k, (kind, n) in stats.skipped.items()), file=sys.stderr)
+        if stats.damage is not None:
+            print(f"structpose play: {stats.damage}", file=sys.stderr)
+            return 1
         return 0
     except (PlayError, BagError) as err:
         print(f"structpose play: {err}", file=sys.stderr)
