@@ -35,7 +35,8 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # Test-only tools, among them independent checkers of the bags we write.
         # colcon + ament_package build the package in a temporary workspace in a test.
-        "test": ["pytest>=7", "ruff>=0.5", "pymcap-cli>=0.30",
+        # pytest-xdist runs the suite on several worker processes (README's test command).
+        "test": ["pytest>=7.3", "pytest-xdist>=3", "ruff>=0.5", "pymcap-cli>=0.30",
                  "colcon-common-extensions>=0.3", "ros-jazzy-ament-package",
                  "mypy>=1.10", "import-linter>=2.0"],
     },

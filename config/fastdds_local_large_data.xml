@@ -2,7 +2,7 @@
 <!-- Fast DDS (rmw_fastrtps_cpp, ROS 2 Jazzy) profile for large images on one machine:
      shared memory with 16 MiB segments for data, UDPv4 on 127.0.0.1 for discovery.
      Use: export FASTRTPS_DEFAULT_PROFILES_FILE=<this file>, for the camera driver and the
-     relocalize node alike. Generated from structpose_ros/testing/processes.py. -->
+     relocalize node alike. Generated from structpose_ros/tools/processes.py. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>

@@ -35,7 +35,7 @@
     # gives it (remap image, not image/compressed). (read-only)
     image_transport: raw
     # Pose solver: '' = the checkpoint's (chosen on validation frames when it was trained;
-    # kabsch for checkpoints that store none); kabsch = one weighted Kabsch alignment (the
+    # robust for checkpoints that store none); kabsch = one weighted Kabsch alignment (the
     # paper); robust = Kabsch then Cauchy re-weighted steps (structpose_ros.model.solver). The
     # covariance factors are the checkpoint's for that solver. (read-only)
     solver: ''

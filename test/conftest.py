@@ -1,6 +1,7 @@
 """Shared test set-up: quiet OpenMP spin-waits on the 2-core machines, common paths."""
 
 import os
+import shutil
 from pathlib import Path
 
 # Must be set before torch is imported: on 2 threads OpenMP spin-waits stall tiny ops ~15 ms.
@@ -23,6 +24,22 @@ def sample() -> Path:
         print(reason)
         pytest.skip(reason)
     return SAMPLE_DIR
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_temp_folders_removed(request, tmp_path_factory):
+    """What a module's fixtures put in the temporary folder goes when the module passed.
+
+    (pytest removes a passing test's tmp_path at once, tmp_path_retention_policy, but the
+    module fixtures' folders, checkpoints of ~90 MB and trained runs, only at the end of the
+    session.)
+    """
+    base = tmp_path_factory.getbasetemp()
+    before, failed = set(base.iterdir()), request.session.testsfailed
+    yield
+    if request.session.testsfailed == failed:
+        for path in set(base.iterdir()) - before:
+            shutil.rmtree(path, ignore_errors=True)
+
 
 def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0) -> Path:
     """Save an untrained (seeded) network as a checkpoint: real file, real loader."""

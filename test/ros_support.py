@@ -17,7 +17,7 @@ _STATE: dict = {}
 def ros_env() -> dict:
     """The environment (also set in os.environ) for this process and the nodes it starts."""
     if "env" not in _STATE:
-        from structpose_ros.testing.processes import ros_environment
+        from structpose_ros.tools.processes import ros_environment
 
         env = ros_environment(int(os.environ.get("STRUCTPOSE_TEST_DOMAIN",
                                                  random.randint(1, 100))))

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from structpose_ros.bag import schemas as ros_schemas
 from structpose_ros.bag.config import BagSourceConfig
-from structpose_ros.bag.frames import FrameReport, read_frames
+from structpose_ros.bag.frames import FrameReport, decode_frame, read_frame_messages, read_frames
 from structpose_ros.bag.reader import (
     BagError,
     bag_files,
@@ -34,6 +34,7 @@ from structpose_ros.core.geometry import make_pose, quaternion_to_rotation
 from structpose_ros.msgs import builders as mb
 from structpose_ros.msgs import types as rm
 from structpose_ros.msgs.checks import check_camera_info
+from structpose_ros.msgs.frame import DepthRejected
 from structpose_ros.msgs.images import numpy_to_image
 from structpose_ros.msgs.poses import pose_matrix
 from structpose_ros.msgs.topics import FrameTopics
@@ -367,7 +368,8 @@ def test_bag_without_the_image_topic_is_refused_by_name(bag: Path) -> None:
         list(read_frames(bag, BagSourceConfig(image_topic="/cam/image")))
 
 
-def test_depth_in_another_frame_is_refused_as_unregistered(frames: list, tmp_path: Path) -> None:
+def test_depth_in_another_frame_drops_the_frame_as_unregistered(frames: list,
+                                                                tmp_path: Path) -> None:
     rgb, depth, pose = frames[0]
     topics = FrameTopics()
     path = tmp_path / "unregistered.mcap"
@@ -378,8 +380,11 @@ def test_depth_in_another_frame_is_refused_as_unregistered(frames: list, tmp_pat
         w.write(topics.depth, numpy_to_image(depth_to_mm(depth), "16UC1", stamp=T0,
                                              frame_id="depth"), T0)
         w.write(topics.pose, mb.pose_stamped(pose, T0, "map"), T0)
-    with pytest.raises(BagError, match="depth header.frame_id 'depth' is not the colour"):
-        list(read_frames(path))
+    report = FrameReport()
+    assert list(read_frames(path, report=report)) == []
+    assert report.dropped == {"depth": 1} and report.frames == 0
+    with pytest.raises(DepthRejected, match="depth header.frame_id 'depth' is not the colour"):
+        decode_frame(next(read_frame_messages(path)))
 
 
 def test_writer_leaves_no_file_when_writing_fails(tmp_path: Path) -> None:

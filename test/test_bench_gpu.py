@@ -24,6 +24,7 @@ def _bench(*args):
                           capture_output=True, text=True, timeout=600, cwd=REPO)
 
 
+@pytest.mark.e2e
 def test_bench_gpu_quick_on_cpu_prints_both_tables_without_the_optional_packages():
     res = _bench("--device", "cpu", "--quick")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]

@@ -9,7 +9,7 @@ import pytest
 from ros_support import REPO, ros_env
 
 from structpose_ros.node.relocalize import READY_TEXT
-from structpose_ros.testing.processes import NodeProcess
+from structpose_ros.tools.processes import NodeProcess
 
 COLCON = Path(sys.executable).with_name("colcon")
 PACKAGE_FILES = ("setup.py", "setup.cfg", "package.xml", "resource", "config", "structpose_ros")
@@ -31,6 +31,7 @@ def workspace(tmp_path):
     return tmp_path / "ws"
 
 
+@pytest.mark.e2e
 def test_colcon_build_installs_a_relocalize_executable_that_reports_ready(workspace, tmp_path):
     from conftest import make_checkpoint
 

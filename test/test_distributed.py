@@ -50,6 +50,7 @@ def test_each_rank_takes_its_equal_share_of_the_global_batch():
         world_from_env({"RANK": "2", "WORLD_SIZE": "2"})
 
 
+@pytest.mark.e2e
 def test_pose_stage_gradients_and_weights_after_3_steps_equal_one_process(scene, tmp_path):
     runs = {}
     for n in (1, 2):
@@ -78,6 +79,7 @@ def _steps(csv_path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.e2e
 def test_a_time_budgeted_two_process_run_ends_both_ranks_at_the_same_step(scene, tmp_path):
     out = tmp_path / "run"
     res = _train(str(scene), str(out), "--profile=cpu", *TINY_FLAGS, "--nproc=2",
@@ -121,6 +123,7 @@ def _rank_pid(launcher: int, rank: int) -> int | None:
     return None
 
 
+@pytest.mark.e2e
 def test_a_killed_rank_fails_the_job_within_60_s_and_resume_then_works(scene, tmp_path):
     out = tmp_path / "run"
     args = [str(scene), str(out), "--profile=cpu", *TINY_FLAGS, "--stage1-epochs=10000",
@@ -157,6 +160,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+@pytest.mark.e2e
 def test_two_torchrun_nodes_on_loopback_train_one_model(scene, tmp_path):
     out = tmp_path / "run"
     port = _free_port()

@@ -9,7 +9,8 @@ import pytest
 from ros_support import ros_env
 
 BIN = Path(sys.executable).parent
-#: Put on PYTHONPATH as sitecustomize: records OMP_WAIT_POLICY at the moment torch is imported.
+#: Put on PYTHONPATH as sitecustomize: records OMP_WAIT_POLICY at the moment torch is
+#: imported, then ends the process (what it would do after is not the question).
 PROBE = '''
 import os, sys
 
@@ -18,7 +19,7 @@ class _TorchImportProbe:
         if name == "torch":
             with open(os.environ["STRUCTPOSE_TORCH_PROBE"], "a") as f:
                 f.write(repr(os.environ.get("OMP_WAIT_POLICY")) + "\\n")
-            sys.meta_path.remove(self)
+            os._exit(0)
         return None
 
 sys.meta_path.insert(0, _TorchImportProbe())

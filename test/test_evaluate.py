@@ -18,11 +18,11 @@ from structpose_ros.baselines.posenet import (
     train_posenet,
 )
 from structpose_ros.core import geometry as g
+from structpose_ros.core.camera import resize_rgb
 from structpose_ros.core.covariance import (
     DEFAULT_COVARIANCE_SCALE,
     FLOOR_STD_M,
     CovarianceScale,
-    pose_error_vectors,
     raw_covariance,
 )
 from structpose_ros.evaluation.estimators import StructposeEstimator
@@ -36,7 +36,7 @@ from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.tools.cli import main
 from structpose_ros.training import config as tc
 from structpose_ros.training import targets as tg
-from structpose_ros.training.dataset import TrainingData, resize_rgb
+from structpose_ros.training.dataset import TrainingData
 from structpose_ros.training.sources import FrameSource, SourceConfig
 
 
@@ -93,7 +93,7 @@ def test_evaluation_reports_the_published_covariance_of_each_posed_frame(scene, 
     pred = reloc.predict(frame.rgb, frame.K)
     raw = raw_covariance(pred.cam_coords, pred.scene_coords, pred.weights,
                          pred.pose_cam_to_world)
-    e = pose_error_vectors(pred.pose_cam_to_world, frame.pose_cam_to_world)[0]
+    e = g.pose_error_vectors(pred.pose_cam_to_world, frame.pose_cam_to_world)[0]
     C = DEFAULT_COVARIANCE_SCALE.position * raw.position + FLOOR_STD_M ** 2 * np.eye(3)
     assert result.rows[0]["cov_mahalanobis_sq_position"] == pytest.approx(
         e @ np.linalg.solve(C, e), rel=1e-6)
@@ -150,7 +150,7 @@ def test_evaluate_command_runs_pnp_and_uniform_variants(scene, checkpoint, tmp_p
     for flags in (["--method", "pnp"], ["--uniform-weights"], ["--solver", "robust"]):
         out = tmp_path / flags[-1].strip("-")
         assert main(["evaluate", str(checkpoint), str(scene), "--out", str(out),
-                     "--no-progress", *flags]) == 0
+                     "--no-progress", "--examples", "0", *flags]) == 0
         assert (out / "summary.json").is_file()
     assert main(["evaluate", str(checkpoint), str(scene), "--method", "pnp",
                  "--uniform-weights", "--out", str(tmp_path / "x")]) == 1

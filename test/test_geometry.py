@@ -1,7 +1,8 @@
-"""Geometry conventions: intrinsics scaling, output grids, unprojection, pose errors."""
+"""Geometry conventions: intrinsics scaling, output grids, unprojection, pose errors, rotations."""
 
 import numpy as np
 import pytest
+from test_pose_output import rotvec
 
 from structpose_ros.core import geometry as g
 
@@ -81,3 +82,25 @@ def test_quaternion_round_trip():
 def test_invert_pose():
     pose = g.make_pose(g.quaternion_to_rotation([0.3, -0.1, 0.2, 0.9]), [1.0, -2.0, 0.5])
     np.testing.assert_allclose(pose @ g.invert_pose(pose), np.eye(4), atol=1e-12)
+
+
+def test_rotation_vector_inverts_rodrigues_up_to_pi():
+    rng = np.random.default_rng(9)
+    for angle in (0.0, 1e-12, 1e-5, 0.3, 2.0, np.pi - 1e-8, np.pi):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        v = g.rotation_vector(rotvec(angle * axis))
+        np.testing.assert_allclose(rotvec(v), rotvec(angle * axis), atol=1e-7)
+
+
+def test_skew_is_the_cross_product_and_error_vectors_undo_a_known_perturbation():
+    rng = np.random.default_rng(10)
+    v, u = rng.normal(size=(2, 3))
+    np.testing.assert_allclose(g.skew(v) @ u, np.cross(v, u), atol=1e-12)
+    np.testing.assert_allclose(g.skew(np.stack([v, u]))[1] @ v, np.cross(u, v), atol=1e-12)
+    gt = g.make_pose(rotvec(rng.normal(size=3)), rng.normal(size=3))
+    dp, dtheta = np.array([0.1, -0.2, 0.05]), np.array([0.02, 0.01, -0.03])
+    est = g.make_pose(rotvec(dtheta) @ gt[:3, :3], gt[:3, 3] + dp)
+    got_dp, got_dtheta = g.pose_error_vectors(est, gt)
+    np.testing.assert_allclose(got_dp, dp, atol=1e-12)
+    np.testing.assert_allclose(got_dtheta, dtheta, atol=1e-12)

@@ -21,8 +21,7 @@ import numpy as np
 import pytest
 
 from structpose_ros.bag.config import BagSourceConfig
-from structpose_ros.bag.frames import read_frames
-from structpose_ros.bag.reader import BagError
+from structpose_ros.bag.frames import FrameReport, decode_frame, read_frame_messages, read_frames
 from structpose_ros.bag.writer import BagWriter, add_frame_topics
 from structpose_ros.core.camera import has_distortion
 from structpose_ros.core.covariance import DEFAULT_COVARIANCE_SCALE
@@ -30,6 +29,7 @@ from structpose_ros.core.geometry import make_pose
 from structpose_ros.core.publish import decide
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.msgs.builders import camera_info, pose_stamped
+from structpose_ros.msgs.checks import FrameRejected
 from structpose_ros.msgs.images import numpy_to_image
 from structpose_ros.msgs.topics import FrameTopics
 from structpose_ros.training.sources import FrameSource, SourceConfig, SourceError
@@ -83,7 +83,7 @@ def _bag_with_camera_info(path, info):
 
 
 @pytest.mark.parametrize("bad", ["last_row", "k10", "nan_d"])
-def test_bag_reading_refuses_the_camera_info_the_node_refuses(tmp_path, bad):
+def test_bag_reading_drops_the_frame_whose_camera_info_the_node_refuses(tmp_path, bad):
     info = camera_info(K, 64, 48, T0, "cam")
     if bad == "last_row":
         info.k[8] = 2.0
@@ -92,8 +92,12 @@ def test_bag_reading_refuses_the_camera_info_the_node_refuses(tmp_path, bad):
     else:
         info.d = [float("nan")] * 5
     bag = _bag_with_camera_info(tmp_path / f"{bad}.mcap", info)
-    with pytest.raises(BagError, match="CameraInfo.(k|d)"):
-        list(read_frames(bag, BagSourceConfig(depth_topic='')))
+    report = FrameReport()
+    assert list(read_frames(bag, BagSourceConfig(depth_topic=''), report)) == []
+    assert report.dropped == {"camera_info": 1}
+    messages = next(read_frame_messages(bag, BagSourceConfig(depth_topic='')))
+    with pytest.raises(FrameRejected, match="CameraInfo.(k|d)"):
+        decode_frame(messages)
     good = _bag_with_camera_info(tmp_path / "good.mcap", camera_info(K, 64, 48, T0, "cam"))
     assert len(list(read_frames(good, BagSourceConfig(depth_topic='')))) == 1
 

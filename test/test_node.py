@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 from ros_support import REPO, ros_env, unique_namespace
 
-from structpose_ros.core.covariance import resolve_covariance_scale
 from structpose_ros.core.geometry import quaternion_to_rotation
 from structpose_ros.core.publish import decide
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
+from structpose_ros.model.covariance_scale import resolve_covariance_scale
 from structpose_ros.msgs.images import encode_compressed
 from structpose_ros.msgs.stamps import stamp_to_ns
-from structpose_ros.node.relocalize import READY_TEXT, REJECT_REASONS
-from structpose_ros.testing.processes import NodeProcess, ros_args
+from structpose_ros.node.relocalize import READY_TEXT
+from structpose_ros.pipeline.processor import REJECT_REASONS
+from structpose_ros.tools.processes import NodeProcess, ros_args
 
 IMAGE, INFO = "camera/image", "camera/camera_info"
 SCENE_TO_MAP = [1.0, -2.0, 0.5, 0.0, 0.0, np.sin(0.3), np.cos(0.3)]
@@ -37,7 +38,7 @@ def start_node(tmp_path, checkpoint, name, ns=None, **params):
 
 
 def make_client(ns, **kwargs):
-    from structpose_ros.testing.ros_client import RelocalizeClient
+    from structpose_ros.tools.ros_client import RelocalizeClient
 
     client = RelocalizeClient(f"{ns}/relocalize", f"{ns}/{IMAGE}", f"{ns}/{INFO}",
                               client_name=f"client_{ns.strip('/')}", **kwargs)

@@ -253,7 +253,7 @@ def test_image_rgb_reorders_every_encoding_whatever_the_padding_and_buffer(encod
 
 
 def test_shipped_fastdds_profile_is_the_one_the_tools_use():
-    from structpose_ros.testing.processes import (
+    from structpose_ros.tools.processes import (
         FASTDDS_LARGE_DATA_PROFILE,
         fastdds_profile_path,
         ros_environment,

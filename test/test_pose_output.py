@@ -1,28 +1,21 @@
-"""Frames, covariance and its calibration: the pure parts of what the node publishes."""
+"""Frames and the covariance model: the pure parts of what the node publishes."""
 
 import numpy as np
 import pytest
 import torch
 
 from structpose_ros.core.covariance import (
-    DEFAULT_COVARIANCE_SCALE,
     CovarianceError,
     CovarianceScale,
     RawCovariance,
     alignment_covariance,
-    calibrate,
-    chi2_quantile_3,
-    covariance_coverage,
     finish_covariance,
-    fit_covariance_scale,
-    pose_error_vectors,
     propagate_covariance,
     raw_covariance,
-    resolve_covariance_scale,
-    rotation_vector,
 )
 from structpose_ros.core.geometry import (
     make_pose,
+    pose_error_vectors,
     quaternion_to_rotation,
     rotation_to_quaternion,
 )
@@ -176,33 +169,6 @@ def test_propagated_covariance_matches_numeric_jacobian_of_the_frame_chain():
                                J @ C @ J.T, rtol=1e-4, atol=1e-10)
 
 
-def test_chi2_quantile_and_fitted_scale_recover_a_known_inflation():
-    assert chi2_quantile_3(0.95) == pytest.approx(7.814727903, abs=1e-6)
-    assert chi2_quantile_3(0.5) == pytest.approx(2.365973884, abs=1e-6)
-    rng = np.random.default_rng(6)
-    n = 4000
-    A = rng.normal(size=(n, 3, 3))
-    raw = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
-    L = np.linalg.cholesky(9.0 * raw)  # true covariance is 9x the raw one
-    errors = (L @ rng.normal(size=(n, 3, 1)))[..., 0]
-    k = fit_covariance_scale(errors, raw)
-    assert k == pytest.approx(9.0, rel=0.1)
-    assert covariance_coverage(errors, k * raw) == pytest.approx(0.95, abs=0.002)
-    assert covariance_coverage(errors, raw) < 0.5          # uncalibrated: far too small
-    res = calibrate(errors[::2], raw[::2], errors[1::2], raw[1::2])
-    assert 0.93 < res.check_coverage < 0.97 and res.fit_frames == n // 2
-
-
-def test_covariance_scale_comes_from_parameter_then_checkpoint_then_default():
-    extra = {"covariance_scale": {"position": 7.0, "rotation": 9.0}}
-    assert resolve_covariance_scale(3.0, 0.0, extra)[0] == CovarianceScale(3.0, 9.0)
-    scale, source = resolve_covariance_scale(0.0, 0.0, extra)
-    assert scale == CovarianceScale(7.0, 9.0) and "position 7 (checkpoint, kabsch)" in source
-    bad = {"covariance_scale": {"position": float("nan"), "rotation": -1}}
-    assert resolve_covariance_scale(0.0, 0.0, bad)[0] == DEFAULT_COVARIANCE_SCALE
-    assert resolve_covariance_scale(0.0, 0.0, None)[1].endswith("(built-in default)")
-
-
 def test_residual_covariance_is_the_weighted_spread_and_a_common_shift_moves_only_position():
     rng = np.random.default_rng(8)
     pose, a, w, b_true, _ = _noisy_problem(rng)
@@ -222,15 +188,6 @@ def test_residual_covariance_is_the_weighted_spread_and_a_common_shift_moves_onl
     C = finish_covariance(RawCovariance(np.eye(3), 2 * np.eye(3)), CovarianceScale(3.0, 5.0))
     np.testing.assert_allclose(np.diag(C), [3 + 1e-6] * 3 + [10 + 1e-6] * 3)
     assert np.count_nonzero(C - np.diag(np.diag(C))) == 0
-
-
-def test_rotation_vector_inverts_rodrigues_up_to_pi():
-    rng = np.random.default_rng(9)
-    for angle in (0.0, 1e-12, 1e-5, 0.3, 2.0, np.pi - 1e-8, np.pi):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        v = rotation_vector(rotvec(angle * axis))
-        np.testing.assert_allclose(rotvec(v), rotvec(angle * axis), atol=1e-7)
 
 
 def test_pose_with_covariance_message_is_what_amcl_accepts():

@@ -49,6 +49,7 @@ def test_bfloat16_predict_stays_close_to_float32_and_is_deterministic(tiny_check
                                   bf16.predict(rgb, f32.camera.K).pose_cam_to_world)
 
 
+@pytest.mark.e2e
 def test_bench_latency_prints_the_cpu_flags_and_a_row_per_precision():
     res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "bench", "latency",
                           "--sizes", "64x48", "--repeats", "1", "--warmup", "0"],
@@ -88,6 +89,7 @@ def test_int8_without_a_calibration_names_the_command_that_makes_one(tiny_checkp
         Relocalizer(tiny_checkpoint, device="cpu", precision="int8")
 
 
+@pytest.mark.e2e
 @needs_avx2
 def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_poses(tmp_path):
     from conftest import make_checkpoint

@@ -10,10 +10,10 @@ from ros_support import REPO, ros_env
 
 from structpose_ros.bag.reader import bag_topics, iter_messages, iter_raw
 from structpose_ros.bag.writer import BagWriter, add_frame_topics, write_frame
-from structpose_ros.core.covariance import resolve_covariance_scale
 from structpose_ros.core.geometry import make_pose
 from structpose_ros.core.publish import decide
 from structpose_ros.core.robot_frames import RobotFrames
+from structpose_ros.model.covariance_scale import resolve_covariance_scale
 from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.msgs.poses import pose_matrix
 from structpose_ros.msgs.stamps import stamp_to_ns
@@ -104,6 +104,7 @@ def test_player_schedule_follows_log_times_scaled_by_rate(bag):
     assert schedule_s(T0 + 3 * PERIOD, T0, 2.0) == pytest.approx(0.05, abs=1e-6)
 
 
+@pytest.mark.e2e
 def test_play_publishes_the_recorded_bytes_with_recorded_timing_and_clock_and_record_keeps_them(
         bag, tmp_path):
     import rclpy

@@ -26,6 +26,7 @@ from structpose_ros.evaluation.replay import run_frames
 from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.msgs.poses import pose_matrix
 from structpose_ros.msgs.stamps import stamp_to_ns
+from structpose_ros.pipeline.config import ProcessorConfig
 from structpose_ros.tools.cli import main
 from structpose_ros.training.sources import FrameSource, SourceConfig
 
@@ -115,8 +116,8 @@ def test_calibrate_reads_the_same_truth_and_refuses_too_few_check_frames(bags, m
     bag, rec = bags[storage]
     reloc = Relocalizer(models[storage], "cpu", log=lambda m: None)
     report = FrameReport()
-    results = list(run_frames(reloc, bag, RobotFrames.identity(), DEFAULT_COVARIANCE_SCALE,
-                              0.0, CONFIG, report=report, need_pose=True))
+    config = ProcessorConfig(RobotFrames.identity(), DEFAULT_COVARIANCE_SCALE, 0.0)
+    results = list(run_frames(reloc, bag, config, CONFIG, report=report, need_pose=True))
     assert_matches_truth({r.stamp_ns: r.gt for r in results}, rec)
     before = models[storage].read_bytes()
     check = bags["sqlite3" if storage == "mcap" else "mcap"][0]

@@ -18,7 +18,7 @@ from test_node import IMAGE, INFO, assert_pose_matches, make_client, start_node,
 
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.node.relocalize import READY_TEXT
-from structpose_ros.testing.processes import NodeProcess, ros_args
+from structpose_ros.tools.processes import NodeProcess, ros_args
 
 DEPTH = "depth"  # the node's own name, not remapped here
 
@@ -282,7 +282,7 @@ def test_gate_and_automatic_initial_pose(tmp_path, checkpoint, relocalizer):
 
 def _params_and_client(checkpoint, ns):
     """The node parameters of the process tests and a client in namespace ``ns``."""
-    from structpose_ros.testing.ros_client import RelocalizeClient
+    from structpose_ros.tools.ros_client import RelocalizeClient
 
     params = {"model_path": str(checkpoint), "device": "cpu", "qos": "reliable",
               "min_quality": 0.0}
@@ -290,7 +290,7 @@ def _params_and_client(checkpoint, ns):
                                     client_name=f"client_{ns.strip('/')}")
 
 
-def _lifecycle_call(client, ns, transition=None):
+def _lifecycle_call(client, ns, transition=None, succeeds=True):
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
@@ -298,7 +298,7 @@ def _lifecycle_call(client, ns, transition=None):
         req = ChangeState.Request()
         req.transition = Transition(id=transition)
         res = client.call(ChangeState, f"{ns}/relocalize/change_state", req, 30)
-        assert res is not None and res.success, (transition, res)
+        assert res is not None and res.success == succeeds, (transition, res)
     state = client.call(GetState, f"{ns}/relocalize/get_state", GetState.Request(), 10)
     return state.current_state.label
 
@@ -318,7 +318,13 @@ def test_lifecycle_transitions_gate_subscribing_and_publishing(tmp_path, checkpo
     try:
         proc.wait_ready("unconfigured", 60)
         assert _lifecycle_call(client, ns) == "unconfigured"
+        # a transition the state does not have fails, and the node stays up in its state
+        for invalid in (Transition.TRANSITION_ACTIVATE, Transition.TRANSITION_DEACTIVATE):
+            assert _lifecycle_call(client, ns, invalid, succeeds=False) == "unconfigured"
+        assert proc.alive() and "is not available in state 'unconfigured'" in proc.output
         assert _lifecycle_call(client, ns, Transition.TRANSITION_CONFIGURE) == "inactive"
+        assert _lifecycle_call(client, ns, Transition.TRANSITION_CONFIGURE,
+                               succeeds=False) == "inactive"
         assert "configured" in proc.output and client.image_pub.get_subscription_count() == 0
         assert _lifecycle_call(client, ns, Transition.TRANSITION_ACTIVATE) == "active"
         client.wait_connected(30)
@@ -343,6 +349,7 @@ def test_lifecycle_transitions_gate_subscribing_and_publishing(tmp_path, checkpo
         assert proc.stop() == 0, proc.output[-3000:]
 
 
+@pytest.mark.e2e
 def test_shutdown_on_sigint_and_sigterm_takes_under_2_s_ten_times(tmp_path, checkpoint,
                                                                    relocalizer):
     env = ros_env()

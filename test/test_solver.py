@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from structpose_ros.core.covariance import resolve_covariance_scale
 from structpose_ros.model.config import KABSCH, SolverConfig, SolverError
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.model.solver import solve
@@ -100,17 +99,6 @@ def test_solver_describe_names_the_settings():
     assert "depth prior" not in SolverConfig("robust").describe()
     assert "depth prior 2" in SolverConfig("robust", depth_prior=2.0).describe()
     assert math.isinf(SolverConfig().depth_prior)
-
-
-def test_covariance_factors_are_per_solver():
-    flat = {"covariance_scale": {"position": 2.0, "rotation": 3.0}}
-    assert resolve_covariance_scale(0, 0, flat, "kabsch")[0].position == 2.0
-    default = resolve_covariance_scale(0, 0, {}, "robust")[0]
-    assert resolve_covariance_scale(0, 0, flat, "robust")[0] == default
-    nested = {"covariance_scale": {"robust": {"position": 5.0, "rotation": 6.0}}}
-    scale, source = resolve_covariance_scale(0, 0, nested, "robust")
-    assert (scale.position, scale.rotation) == (5.0, 6.0) and "robust" in source
-    assert resolve_covariance_scale(0, 0, nested, "kabsch")[0] == default
 
 
 def test_relocalizer_runs_the_checkpoint_solver_unless_told_otherwise(tiny_checkpoint, tmp_path):

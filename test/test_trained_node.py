@@ -17,11 +17,11 @@ import pytest
 from ros_support import REPO, ros_env, unique_namespace
 
 from structpose_ros.bag.frames import read_frames
-from structpose_ros.core.covariance import covariance_coverage
+from structpose_ros.evaluation.covariance_fit import covariance_coverage
 from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.node.config import DEFAULT_MIN_QUALITY
 from structpose_ros.node.relocalize import READY_TEXT
-from structpose_ros.testing.processes import NodeProcess, ros_args
+from structpose_ros.tools.processes import NodeProcess, ros_args
 
 pytestmark = pytest.mark.slow
 
@@ -91,7 +91,7 @@ def _render_other_scene(K, size):
 
 def test_wrong_images_score_below_min_quality_and_publish_no_pose(trained, tmp_path):
     from structpose_ros.msgs.stamps import stamp_to_ns
-    from structpose_ros.testing.ros_client import RelocalizeClient
+    from structpose_ros.tools.ros_client import RelocalizeClient
 
     frames = list(read_frames(trained["test_bag"]))
     K, size = frames[0].K, (frames[0].width, frames[0].height)

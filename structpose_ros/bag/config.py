@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from structpose_ros.msgs import topics as tp
-from structpose_ros.msgs.topics import FrameTopics
 
 #: Default largest stamp difference between a colour image and the depth image paired with it.
 DEPTH_TOLERANCE_S = 0.02
@@ -59,11 +58,6 @@ class BagSourceConfig:
     def has_pose_source(self) -> bool:
         """Whether poses are asked for (a pose topic or a tf world frame)."""
         return bool(self.tf_world_frame or self.pose_topic)
-
-    def frame_topics(self) -> FrameTopics:
-        """The image, camera info and depth topics (the pose is looked up separately)."""
-        return FrameTopics(self.image_topic, self.camera_info_topic, self.depth_topic or None,
-                           None)
 
     def describe(self) -> str:
         """Where the poses come from, in words."""

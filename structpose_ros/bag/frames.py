@@ -9,9 +9,13 @@
 * the camera pose at its stamp, interpolated from a pose topic or ``/tf`` + ``/tf_static``
   (:mod:`structpose_ros.bag.poses`).
 
-Images and CameraInfo pass the checks of :mod:`structpose_ros.msgs.checks`, like the node's.
-What was found, paired and dropped (and why) is counted in a :class:`FrameReport`, which
-every command prints the same way. A damaged bag (truncated, bad CRC, damaged rows) gives its
+:func:`read_frame_messages` gives each frame as its messages (what replay hands to the
+node's :class:`~structpose_ros.pipeline.processor.FrameProcessor`); :func:`read_frames`
+decodes them with :mod:`structpose_ros.msgs.frame`, the node's own decoding: a message it
+refuses (an unknown encoding, a wrong step, a CompressedImage that does not decode, an
+absurd CameraInfo) drops that frame, counted by reason, and reading goes on. What was
+found, paired and dropped (and why) is counted in a :class:`FrameReport`, which every
+command prints the same way. A damaged bag (truncated, bad CRC, damaged rows) gives its
 readable prefix; with ``keep_damaged`` reading then ends normally with the damage noted in the
 report, otherwise :class:`~structpose_ros.bag.reader.DamagedBag` is raised.
 """
@@ -38,17 +42,42 @@ from structpose_ros.bag.reader import (
     iter_messages,
     topics_present,
 )
-from structpose_ros.msgs.checks import check_camera_info
-from structpose_ros.msgs.images import colour_rgb, depth_metres
+from structpose_ros.msgs.checks import INPUT_REASONS, FrameRejected
+from structpose_ros.msgs.frame import DepthRejected, decode_colour, registered_depth
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.msgs.types import CameraInfoLike
 
-#: Why an image gave no frame -> what it means.
+#: Why an image gave no frame -> what it means: the pairing's reasons, and (in
+#: :func:`read_frames`) the node's input checks and a depth image that is not usable.
 DROP_REASONS = {
     "no_camera_info": "no CameraInfo for its frame_id stamped at or before it",
     "no_depth": "no unused depth image within the depth tolerance",
     "no_pose": "no pose at its stamp (outside the pose samples, or in a gap)",
+    "depth": "its depth image is not registered to it (frame_id, field of view) or does "
+             "not decode",
+    **{k: v for k, v in INPUT_REASONS.items() if k != "no_camera_info"},
 }
+
+
+@dataclass
+class FrameMessages:
+    """One colour image's messages, paired, not yet decoded.
+
+    ``image`` (Image or CompressedImage), its ``camera_info``, the ``depth`` message nearest
+    in stamp (None without), and the camera's ``pose_cam_to_world`` (4, 4) at ``stamp_ns``
+    when the bag has a pose source.
+    """
+
+    stamp_ns: int
+    image: Any
+    camera_info: CameraInfoLike
+    depth: Any
+    pose_cam_to_world: np.ndarray | None = None
+
+    @property
+    def frame_id(self) -> str:
+        """The colour camera's frame_id."""
+        return str(self.image.header.frame_id)
 
 
 @dataclass
@@ -128,12 +157,14 @@ class _Pairer:
     Images are completed in stamp order. An image waits while its partners may still come: its
     CameraInfo, or a depth image within the tolerance (until a depth stamped past the window
     has arrived). At most ``max_pending`` images and depth images wait; older ones are dropped
-    and counted.
+    and counted. An image without depth is dropped (``no_depth``) when ``depth_each_frame``,
+    else given without it.
     """
 
     def __init__(self, config: BagSourceConfig, image_topics: set[str], need_depth: bool,
-                 report: FrameReport, max_pending: int) -> None:
+                 report: FrameReport, max_pending: int, depth_each_frame: bool) -> None:
         self.config, self.image_topics, self.need_depth = config, image_topics, need_depth
+        self.depth_each_frame = depth_each_frame
         self.tolerance_ns = int(round(config.depth_tolerance_s * 1e9))
         self.report, self.max_pending = report, max_pending
         self.images: list[tuple[int, int, Any]] = []  # (stamp, arrival, message), sorted
@@ -142,7 +173,7 @@ class _Pairer:
         self.depth_seen = -(2**63)
         self._arrival = 0
 
-    def add(self, m: BagMessage) -> Iterator[BagFrame]:
+    def add(self, m: BagMessage) -> Iterator[FrameMessages]:
         stamp = stamp_to_ns(m.message.header.stamp)
         self._arrival += 1
         if m.topic == self.config.camera_info_topic:
@@ -158,7 +189,7 @@ class _Pairer:
         yield from self._drain(final=False)
         yield from self._evict()
 
-    def finish(self) -> Iterator[BagFrame]:
+    def finish(self) -> Iterator[FrameMessages]:
         """Complete what can be completed; count the rest."""
         yield from self._drain(final=True)
         self.report.unpaired_depth += len(self.depths)
@@ -169,15 +200,15 @@ class _Pairer:
         i = bisect.bisect_right(history, stamp, key=_stamp)
         return history[i - 1][2] if i else None
 
-    def _drain(self, final: bool) -> Iterator[BagFrame]:
+    def _drain(self, final: bool) -> Iterator[FrameMessages]:
         while self.images:
             frame = self._complete_oldest(final)
             if frame == "wait":
                 return
-            if isinstance(frame, BagFrame):
+            if isinstance(frame, FrameMessages):
                 yield frame
 
-    def _complete_oldest(self, final: bool) -> BagFrame | Literal["dropped", "wait"]:
+    def _complete_oldest(self, final: bool) -> FrameMessages | Literal["dropped", "wait"]:
         """The oldest image's frame, or whether it was dropped or must wait."""
         stamp, _, image = self.images[0]
         info = self._camera_info(image, stamp)
@@ -191,11 +222,11 @@ class _Pairer:
             if not final and self.depth_seen < stamp + self.tolerance_ns:
                 return "wait"  # a nearer depth image may still come
             depth = self._take_depth(stamp)
-            if depth is None:
+            if depth is None and self.depth_each_frame:
                 self._drop("no_depth")
                 return "dropped"
         self.images.pop(0)
-        return _to_frame(stamp, image, depth, info)
+        return FrameMessages(stamp, image, info, depth)
 
     def _take_depth(self, stamp: int) -> Any:
         """The unused depth image nearest ``stamp`` within the tolerance (removed), or None."""
@@ -218,34 +249,29 @@ class _Pairer:
         self.images.pop(0)
         self.report.dropped[reason] += 1
 
-    def _evict(self) -> Iterator[BagFrame]:
+    def _evict(self) -> Iterator[FrameMessages]:
         """Images waiting beyond ``max_pending`` are completed with what is there, or dropped."""
         while len(self.images) > self.max_pending:
             frame = self._complete_oldest(final=True)
-            if isinstance(frame, BagFrame):
+            if isinstance(frame, FrameMessages):
                 yield frame
         while len(self.depths) > self.max_pending:
             self.depths.pop(0)
             self.report.unpaired_depth += 1
 
 
-def _to_frame(stamp: int, image: Any, depth_msg: Any, info: CameraInfoLike) -> BagFrame:
-    rgb = colour_rgb(image)
-    h, w = rgb.shape[:2]
-    frame_id = image.header.frame_id
-    K, D, model = check_camera_info(info, w, h, frame_id)
-    depth = None
-    if depth_msg is not None:
-        if depth_msg.header.frame_id != frame_id:
-            raise ValueError(
-                f"depth header.frame_id {depth_msg.header.frame_id!r} is not the colour "
-                f"camera's {frame_id!r}: depth must be registered to the colour camera")
-        depth = depth_metres(depth_msg)
-        if depth.shape != (h, w):
-            raise ValueError(f"depth image {depth.shape[1]}x{depth.shape[0]} does not match "
-                             f"the {w}x{h} colour image")
-    return BagFrame(stamp_ns=stamp, rgb=rgb, K=K, depth_m=depth, pose_cam_to_world=None,
-                    frame_id=frame_id, width=w, height=h, distortion_model=model, D=D)
+def decode_frame(messages: FrameMessages) -> BagFrame:
+    """The frame's pixels, K and depth, decoded as the node decodes them.
+
+    Raises FrameRejected (colour image, CameraInfo) or DepthRejected (depth image).
+    """
+    colour = decode_colour(messages.image, messages.camera_info)
+    w, h = colour.size
+    depth = None if messages.depth is None else \
+        registered_depth(messages.depth, messages.frame_id, (w, h))
+    return BagFrame(stamp_ns=messages.stamp_ns, rgb=colour.rgb, K=colour.K, depth_m=depth,
+                    pose_cam_to_world=messages.pose_cam_to_world, frame_id=messages.frame_id,
+                    width=w, height=h, distortion_model=colour.distortion_model, D=colour.D)
 
 
 def _image_topics(path: Path, config: BagSourceConfig, present: dict[str, TopicInfo] | None
@@ -297,16 +323,40 @@ def read_frames(path: str | os.PathLike, config: BagSourceConfig = DEFAULT_SOURC
                 report: FrameReport | None = None, need_pose: bool = False,
                 depth: str = "optional", keep_damaged: bool = False, max_pending: int = 64
                 ) -> Iterator[BagFrame]:
-    """Frames of one bag (module docstring), in colour-stamp order.
+    """Frames of one bag (module docstring), decoded, in colour-stamp order.
+
+    As :func:`read_frame_messages`, each frame decoded by :func:`decode_frame`; a frame whose
+    messages it refuses is dropped and counted under the refusal's reason. Where depth is
+    read, a frame needs it: one without a depth image in the tolerance is dropped
+    (``no_depth``).
+    """
+    yield from _read(path, config, report, need_pose, depth, keep_damaged, max_pending,
+                     decode=True)
+
+
+def read_frame_messages(path: str | os.PathLike, config: BagSourceConfig = DEFAULT_SOURCE,
+                        report: FrameReport | None = None, need_pose: bool = False,
+                        depth: str = "optional", keep_damaged: bool = False,
+                        max_pending: int = 64) -> Iterator[FrameMessages]:
+    """Frames of one bag (module docstring) as their paired messages, in colour-stamp order.
 
     ``need_pose``: the caller needs ground truth: a bag without the pose source is an error
     naming the options, and frames without a pose at their stamp are dropped (counted);
     otherwise poses are looked up when the bag has the pose source, and may be None.
-    ``depth``: one of :data:`DEPTH_USES`. Raises BagError for a bag without the colour or
-    CameraInfo topic (or a required depth or pose source), naming the options and the bag's
-    topics; for a message that fails its checks; and (without ``keep_damaged``) for a damaged
-    file, after the frames before the damage.
+    ``depth``: one of :data:`DEPTH_USES`; where depth is read, a frame without a depth image
+    in the tolerance comes with ``depth`` None (the node poses it from RGB alone). Raises
+    BagError for a bag without the colour or CameraInfo topic (or a required depth or pose
+    source), naming the options and the bag's topics, and for a message without a usable
+    header; and (without ``keep_damaged``) for a
+    damaged file, after the frames before the damage.
     """
+    yield from _read(path, config, report, need_pose, depth, keep_damaged, max_pending,
+                     decode=False)
+
+
+def _read(path: str | os.PathLike, config: BagSourceConfig, report: FrameReport | None,
+          need_pose: bool, depth: str, keep_damaged: bool, max_pending: int, decode: bool
+          ) -> Iterator[Any]:
     if depth not in DEPTH_USES:
         raise ValueError(f"depth must be one of {DEPTH_USES}, got {depth!r}")
     path = Path(path)
@@ -332,31 +382,29 @@ def read_frames(path: str | os.PathLike, config: BagSourceConfig = DEFAULT_SOURC
         return
     wanted = {*image_topics, config.camera_info_topic} | ({config.depth_topic} if need_depth
                                                           else set())
-    pairer = _Pairer(config, set(image_topics), need_depth, report, max_pending)
+    pairer = _Pairer(config, set(image_topics), need_depth, report, max_pending,
+                     depth_each_frame=decode)
+
+    def given(frames: list[FrameMessages]) -> Iterator[Any]:
+        return _with_poses(frames, poses, need_pose, report, decode)
+
     try:
         for m in iter_messages(path, wanted):
             report.messages += 1
             try:
                 frames = list(pairer.add(m))
             except (ValueError, AttributeError) as err:
-                raise BagError(f"{path}: {m.topic} message {report.messages} stamped "
-                               f"{stamp_to_ns(m.message.header.stamp)} ns: {err}") from err
-            yield from _with_poses(frames, poses, need_pose, report)
+                raise BagError(f"{path}: {m.topic} message {report.messages}: its header is "
+                               f"unusable ({err})") from err
+            yield from given(frames)
     except DamagedBag as err:
         # the messages before the damage are sound: complete the frames they make
-        yield from _with_poses(_finish(path, pairer), poses, need_pose, report)
+        yield from given(list(pairer.finish()))
         if not keep_damaged:
             raise DamagedBag(f"{err} ({report.frames} frames)") from err
         report.damage.append(str(err))
         return
-    yield from _with_poses(_finish(path, pairer), poses, need_pose, report)
-
-
-def _finish(path: Path, pairer: _Pairer) -> list[BagFrame]:
-    try:
-        return list(pairer.finish())
-    except (ValueError, AttributeError) as err:
-        raise BagError(f"{path}: at the end of the bag: {err}") from err
+    yield from given(list(pairer.finish()))
 
 
 def _poses(path: Path, config: BagSourceConfig, present: dict[str, TopicInfo] | None,
@@ -378,13 +426,22 @@ def _poses(path: Path, config: BagSourceConfig, present: dict[str, TopicInfo] | 
     return poses
 
 
-def _with_poses(frames: list[BagFrame], poses: BagPoses | None, need_pose: bool,
-                report: FrameReport) -> Iterator[BagFrame]:
+def _with_poses(frames: list[FrameMessages], poses: BagPoses | None, need_pose: bool,
+                report: FrameReport, decode: bool) -> Iterator[Any]:
     for frame in frames:
         if poses is not None:
             frame.pose_cam_to_world = poses.pose_at(frame.stamp_ns, frame.frame_id)
         if need_pose and frame.pose_cam_to_world is None:
             report.dropped["no_pose"] += 1
             continue
+        if decode:
+            try:
+                decoded = decode_frame(frame)
+            except FrameRejected as err:
+                report.dropped[err.reason] += 1
+                continue
+            except DepthRejected:
+                report.dropped["depth"] += 1
+                continue
         report.frames += 1
-        yield frame
+        yield decoded if decode else frame

@@ -1,1 +1,5 @@
-"""Baselines evaluated in the same harness: PoseNet-style regression and PnP-RANSAC."""
+"""Baselines in the evaluation's harness: PoseNet regression and PnP-RANSAC, with estimators.
+
+Builds on evaluation (the ``Estimate`` form) and every layer below it; never bench, node or
+tools; no rclpy.
+"""

@@ -5,17 +5,22 @@ The 2D points are the centres of the 1/8 output cells in *input* pixels,
 3D points are the predicted scene coordinates of those cells. ``cv2.solvePnPRansac`` finds
 the world-to-camera transform, which is inverted to the camera-to-world pose. The predicted
 depth and the weighting CNN are not used: this isolates what the scene coordinates alone
-give with a robust estimator.
+give with a robust estimator. :class:`PnPEstimator` runs it in the evaluation's harness
+(:mod:`structpose_ros.evaluation.estimators`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from structpose_ros.core.geometry import cell_centres, make_pose
+from structpose_ros.evaluation.estimators import Estimate, prediction_maps
+from structpose_ros.model.checkpoint import Checkpoint
+from structpose_ros.model.relocalizer import Relocalizer
 
 #: Default inlier threshold, in pixels of a 640-pixel-wide image (DSAC's 10 px); scaled to the
 #: actual input width.
@@ -73,3 +78,28 @@ def pnp_ransac_pose(scene_coords: np.ndarray, K_input: np.ndarray, input_width: 
     t = -R @ tvec.reshape(3)
     n_in = int(len(inliers))
     return PnPResult(make_pose(R, t), True, n_in / len(obj), n_in)
+
+
+class PnPEstimator:
+    """PnP-RANSAC on the structpose model's predicted scene coordinates (quality: inlier share)."""
+
+    def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
+                 config: PnPConfig | None = None, name: str = "PnP-RANSAC") -> None:
+        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
+        self.config = config or PnPConfig()
+        self.name = name
+        self.input_size = self.reloc.input_size
+
+    def __call__(self, rgb: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None = None
+                 ) -> Estimate:
+        """Predict one frame (PnP uses no depth)."""
+        pred = self.reloc.predict(rgb, K)
+        res = pnp_ransac_pose(pred.scene_coords, pred.K_input, self.input_size[0], self.config)
+        maps = prediction_maps(pred)
+        if res.ok:
+            pose = res.pose_cam_to_world
+            maps["endpoint_error_m"] = np.linalg.norm(
+                pred.cam_coords @ pose[:3, :3].T + pose[:3, 3] - pred.scene_coords,
+                axis=-1).astype(np.float32)
+        return Estimate(res.pose_cam_to_world, res.ok, res.inlier_ratio if res.ok else 0.0,
+                        pred.K_input, maps)

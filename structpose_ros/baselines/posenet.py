@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from structpose_ros.core.camera import CameraModel
+from structpose_ros.core.camera import CameraModel, resize_rgb
 from structpose_ros.core.geometry import (
     make_pose,
     quaternion_to_rotation,
@@ -48,7 +48,6 @@ from structpose_ros.training.dataset import (
     TrainingData,
     collate,
     epoch_order,
-    resize_rgb,
 )
 from structpose_ros.training.trainer import lr_factor
 
@@ -111,6 +110,8 @@ def save_posenet(path: str | Path, net: PoseNetRegressor, camera: CameraModel,
 
 def is_posenet_checkpoint(path: str | Path) -> bool:
     """Whether ``path`` is a PoseNet checkpoint (read with weights_only=True)."""
+    if not Path(path).is_file():  # a device or pipe is not read (it may never end)
+        return False
     try:
         raw = torch.load(Path(path), map_location="cpu", weights_only=True)
     except Exception:  # noqa: BLE001 - any unreadable file is simply not one
@@ -200,7 +201,8 @@ def train_posenet(config: TrainConfig, data: TrainingData, out_path: str | Path,
     log(f"PoseNet: {epoch} epoch(s) in {elapsed:.0f} s; s_x {float(net.s_x.detach()):.2f}, "
         f"s_q {float(net.s_q.detach()):.2f}")
     assert data.K_input is not None
-    camera = CameraModel(K=data.K_input, width=config.input_width, height=config.input_height)
+    camera = CameraModel(K=data.K_input, width=config.model.input_width,
+                         height=config.model.input_height)
     return save_posenet(out_path, net.cpu(), camera,
                         extra={"epochs": epoch, "seconds": elapsed, "config": config.to_dict(),
                                "data": data.fingerprint})

@@ -227,12 +227,13 @@ def _path(path: Path | None) -> Path:
 
 def _estimators(trained: _Trained, dev: str) -> list[tuple[str, Estimator, bool, str]]:
     """(label, estimator, uniform weights, key) of every method in the table."""
+    from structpose_ros.baselines.pnp import PnPEstimator
     from structpose_ros.baselines.posenet import PoseNetEstimator
-    from structpose_ros.evaluation.estimators import PnPEstimator, StructposeEstimator
+    from structpose_ros.evaluation.estimators import StructposeEstimator
     from structpose_ros.model.config import SOLVERS
 
     model = trained.result.model_path
-    default = trained.solver or trained.config.solver
+    default = trained.solver or trained.config.solver.name
     out: list[tuple[str, Estimator, bool, str]] = [
         (f"structpose ({default}, default)", StructposeEstimator(model, dev), False,
          "structpose")]

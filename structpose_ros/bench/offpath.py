@@ -34,13 +34,12 @@ from structpose_ros.core.covariance import (
     DEFAULT_COVARIANCE_SCALE,
     FLOOR_STD_M,
     FLOOR_STD_RAD,
-    covariance_coverage,
-    fit_covariance_scale,
     published_block,
 )
 from structpose_ros.core.geometry import pose_errors
 from structpose_ros.evaluation import confidence as ec
 from structpose_ros.evaluation.calibration import CalibrationData
+from structpose_ros.evaluation.covariance_fit import covariance_coverage, fit_covariance_scale
 from structpose_ros.evaluation.metrics import failure_awareness, reliability
 from structpose_ros.model.relocalizer import Prediction, Relocalizer
 from structpose_ros.training.sources import FrameSource, SourceConfig, SourceFrame

@@ -26,6 +26,22 @@ DISTORTION_EPS = 1e-9
 RECTIFIABLE = ("plumb_bob", "rational_polynomial", "equidistant")
 
 
+def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``rgb`` resized to ``size`` (width, height): the one resize rule of colour images.
+
+    Area averaging when shrinking, bilinear when enlarging; the image itself when it has the
+    size. The Relocalizer resizes every image with it, training every sample, so the network
+    sees the same pixels at run time as it learned from. Scale K with
+    :func:`~structpose_ros.core.geometry.resize_intrinsics`.
+    """
+    h, w = rgb.shape[:2]
+    if (w, h) == tuple(size):
+        return rgb
+    shrink = w > size[0] or h > size[1]
+    return cv2.resize(rgb, tuple(size), interpolation=cv2.INTER_AREA if shrink
+                      else cv2.INTER_LINEAR)
+
+
 class CameraError(ValueError):
     """A camera that cannot be used as asked (e.g. a distortion model that is not undone)."""
 

@@ -1,4 +1,4 @@
-"""Covariance of a weighted-Kabsch pose, its propagation to the robot's frames, its calibration.
+"""Covariance of a weighted-Kabsch pose: its model, its propagation to the robot's frames.
 
 Model. The network gives, per output cell i, a camera-frame point ``a_i``, a scene point
 ``b_i`` and a weight ``w_i``; the pose (R, c) (camera-to-scene rotation, camera position)
@@ -35,11 +35,14 @@ Calibration. The published covariance is block diagonal::
 
     C = [[k_pos S, 0], [0, k_rot C_rot]] + diag(floor^2)
 
-with ``k_pos``, ``k_rot`` (:class:`CovarianceScale`) fitted on held-out frames
-(:func:`fit_covariance_scale`) so that 95% of their position (rotation) errors fall inside
-the 95% ellipsoid, ``e^T C^-1 e <= chi2_3(0.95) = 7.815``; the floor (1 mm, 1 mrad) keeps C
+(:func:`finish_covariance`) with ``k_pos``, ``k_rot`` (:class:`CovarianceScale`) fitted on
+held-out frames so that 95% of their position (rotation) errors fall inside the 95%
+ellipsoid, ``e^T C^-1 e <= chi2_3(0.95) = 7.815``
+(:mod:`structpose_ros.evaluation.covariance_fit`); the floor (1 mm, 1 mrad) keeps C
 positive definite when the residuals vanish. ``structpose calibrate`` writes the factors
-into the checkpoint.
+into the checkpoint (:mod:`structpose_ros.model.covariance_scale`), and
+:data:`DEFAULT_COVARIANCE_SCALE` stands in where none were fitted. The error vectors the
+covariance describes are :func:`~structpose_ros.core.geometry.pose_error_vectors`.
 
 Propagation (first order, exact for the linear parts): the base frame at lever arm
 ``l = R t_cb`` from the camera (``t_cb``: the base origin in camera coordinates) has
@@ -49,13 +52,11 @@ rotates both blocks by the rotation of ``scene_to_map``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from structpose_ros.core.geometry import invert_pose
+from structpose_ros.core.geometry import invert_pose, skew
 
 #: Standard deviations added in quadrature to the published covariance's diagonal:
 #: position (metres) and rotation (radians).
@@ -69,15 +70,6 @@ MIN_POINTS = 6
 
 class CovarianceError(ValueError):
     """The alignment is too degenerate for a covariance (too few points, singular H)."""
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices [v]_x, shape (..., 3, 3), with [v]_x u = v x u."""
-    v = np.asarray(v, dtype=np.float64)
-    z = np.zeros(v.shape[:-1])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1),
-                     np.stack([-y, x, z], -1)], -2)
 
 
 def alignment_covariance(cam_pts: np.ndarray, scene_pts: np.ndarray, weights: np.ndarray,
@@ -216,156 +208,8 @@ def finish_covariance(raw: RawCovariance, scale: CovarianceScale) -> np.ndarray:
     return C
 
 
-def rotation_vector(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis x angle, radians) of a 3x3 rotation; angles up to pi."""
-    R = np.asarray(R, dtype=np.float64)
-    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * axis  # first order: R ~ I + [v]_x
-    if np.pi - angle < 1e-6:  # near pi the antisymmetric part vanishes; use the diagonal
-        v = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
-        i = int(np.argmax(v))
-        v = (R[:, i] + np.eye(3)[i]) / np.sqrt(2.0 * (1.0 + R[i, i]))
-        return angle * v
-    return angle / (2.0 * np.sin(angle)) * axis
-
-
-def pose_error_vectors(pose_est: np.ndarray, pose_gt: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """(position error, rotation error vector) in the convention of the covariance.
-
-    ``est = (Exp(dtheta) R_gt, c_gt + dp)``: dp (metres) and dtheta (radians, about the
-    frame's axes), the quantities the 6x6 covariance describes.
-    """
-    est, gt = np.asarray(pose_est, np.float64), np.asarray(pose_gt, np.float64)
-    return est[:3, 3] - gt[:3, 3], rotation_vector(est[:3, :3] @ gt[:3, :3].T)
-
-
-def chi2_cdf_3(x: float) -> float:
-    """CDF of the chi-square distribution with 3 degrees of freedom."""
-    if x <= 0:
-        return 0.0
-    return math.erf(math.sqrt(x / 2)) - math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
-
-
-def chi2_quantile_3(p: float) -> float:
-    """Quantile of the 3-dof chi-square distribution (bisection; 0.95 -> 7.8147)."""
-    if not 0.0 < p < 1.0:
-        raise ValueError(f"probability must lie in (0, 1), got {p}")
-    lo, hi = 0.0, 200.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if chi2_cdf_3(mid) < p else (lo, mid)
-    return 0.5 * (lo + hi)
-
-
-def mahalanobis_sq(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
-    """``e^T C^-1 e`` for errors (N, 3) and covariances (N, 3, 3)."""
-    e = np.asarray(errors, dtype=np.float64)
-    x = np.linalg.solve(np.asarray(covs, dtype=np.float64), e[..., None])[..., 0]
-    return np.einsum("ni,ni->n", e, x)
-
-
-def fit_covariance_scale(position_errors: np.ndarray, position_covs: np.ndarray,
-                         coverage: float = 0.95) -> float:
-    """Factor k with which ``coverage`` of the errors lie inside the ``coverage`` ellipsoid.
-
-    Args:
-        position_errors: (N, 3) estimated minus true camera positions, metres (any one
-            frame, the same for the covariances).
-        position_covs: (N, 3, 3) position blocks of the *unscaled* ``C_raw``.
-        coverage: the ellipsoid's probability (0.95 -> chi2_3 = 7.815).
-
-    Returns:
-        ``k = quantile_coverage(e^T C_raw^-1 e) / chi2_3(coverage)``: with ``k * C_raw`` the
-        share of these frames inside the ellipsoid is ``coverage``.
-    """
-    d2 = mahalanobis_sq(position_errors, position_covs)
-    if d2.size == 0:
-        raise ValueError("no frames to fit the covariance scale on")
-    return float(np.quantile(d2, coverage) / chi2_quantile_3(coverage))
-
-
-def covariance_coverage(position_errors: np.ndarray, position_covs: np.ndarray,
-                        coverage: float = 0.95) -> float:
-    """Share of frames whose position error lies inside the ``coverage`` ellipsoid of its cov."""
-    d2 = mahalanobis_sq(position_errors, position_covs)
-    return float(np.mean(d2 <= chi2_quantile_3(coverage)))
-
-
-@dataclass(frozen=True)
-class CalibrationResult:
-    """A fitted scale and what it achieves: coverage on the fit and on the check frames."""
-
-    scale: float
-    fit_frames: int
-    check_frames: int
-    fit_coverage: float
-    check_coverage: float
-
-
-def calibrate(fit_errors: np.ndarray, fit_covs: np.ndarray, check_errors: np.ndarray,
-              check_covs: np.ndarray, coverage: float = 0.95) -> CalibrationResult:
-    """Fit k on one set of frames and report the coverage it gives on another (held out).
-
-    Errors (N, 3) metres and unscaled position covariances (N, 3, 3) as in
-    :func:`fit_covariance_scale`.
-    """
-    k = fit_covariance_scale(fit_errors, fit_covs, coverage)
-    check = (covariance_coverage(check_errors, k * np.asarray(check_covs), coverage)
-             if len(check_errors) else float("nan"))
-    return CalibrationResult(k, len(fit_errors), len(check_errors),
-                             covariance_coverage(fit_errors, k * np.asarray(fit_covs), coverage),
-                             check)
-
-
 #: Calibration factors used when neither the node parameters nor the checkpoint set them:
 #: 'structpose calibrate' on the two held-out sequences of a synthetic room (seed 0) for a
 #: 15-minute cpu-profile model at 160x120 gave k_pos 2.0 and 3.6, k_rot 34 and 40. A
 #: checkpoint's own factors take precedence: fit them for each model and site.
 DEFAULT_COVARIANCE_SCALE = CovarianceScale(position=3.0, rotation=40.0)
-#: Key of the fitted factors in a checkpoint's ``extra``: {"position": k, "rotation": k}.
-CHECKPOINT_KEY = "covariance_scale"
-
-
-def _positive(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) \
-        and math.isfinite(value) and value > 0
-
-
-def stored_covariance_scale(checkpoint_extra: dict[str, Any] | None, solver: str
-                            ) -> dict[str, Any]:
-    """The factors a checkpoint stores for ``solver`` ({} when none).
-
-    ``extra["covariance_scale"]`` maps solver names to {position, rotation}; a flat
-    {position, rotation} (written before there were several solvers) is the ``kabsch`` one.
-    """
-    stored = (checkpoint_extra or {}).get(CHECKPOINT_KEY)
-    if not isinstance(stored, dict):
-        return {}
-    if "position" in stored or "rotation" in stored:
-        return stored if solver == "kabsch" else {}
-    own = stored.get(solver)
-    return own if isinstance(own, dict) else {}
-
-
-def resolve_covariance_scale(position: float, rotation: float,
-                             checkpoint_extra: dict[str, Any] | None, solver: str = "kabsch"
-                             ) -> tuple[CovarianceScale, str]:
-    """Factors and where they came from: parameter, checkpoint (for ``solver``) or default.
-
-    Each factor is the parameter if > 0, else the checkpoint's for ``solver``, else the
-    built-in default.
-    """
-    stored = stored_covariance_scale(checkpoint_extra, solver)
-    out, sources = {}, []
-    for name, param in (("position", position), ("rotation", rotation)):
-        if param > 0:
-            out[name], src = float(param), "parameter"
-        elif _positive(stored.get(name)):
-            out[name], src = float(stored[name]), f"checkpoint, {solver}"
-        else:
-            out[name], src = getattr(DEFAULT_COVARIANCE_SCALE, name), "built-in default"
-        sources.append(f"{name} {out[name]:.4g} ({src})")
-    return CovarianceScale(**out), ", ".join(sources)

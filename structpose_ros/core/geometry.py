@@ -144,6 +144,43 @@ def pose_errors(pose_est: np.ndarray, pose_gt: np.ndarray) -> tuple[np.ndarray, 
     return t_err, rotation_error_deg(pose_est[..., :3, :3], pose_gt[..., :3, :3])
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices [v]_x, shape (..., 3, 3), with [v]_x u = v x u."""
+    v = np.asarray(v, dtype=np.float64)
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1),
+                     np.stack([-y, x, z], -1)], -2)
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis x angle, radians) of a 3x3 rotation; angles up to pi."""
+    R = np.asarray(R, dtype=np.float64)
+    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * axis  # first order: R ~ I + [v]_x
+    if np.pi - angle < 1e-6:  # near pi the antisymmetric part vanishes; use the diagonal
+        v = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
+        i = int(np.argmax(v))
+        v = (R[:, i] + np.eye(3)[i]) / np.sqrt(2.0 * (1.0 + R[i, i]))
+        return angle * v
+    return angle / (2.0 * np.sin(angle)) * axis
+
+
+def pose_error_vectors(pose_est: np.ndarray, pose_gt: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(position error, rotation error vector) between two 4x4 poses, as vectors.
+
+    ``est = (Exp(dtheta) R_gt, c_gt + dp)``: dp (metres) and dtheta (radians, about the
+    frame's fixed axes), the quantities the published 6x6 pose covariance describes
+    (:mod:`structpose_ros.core.covariance`); :func:`pose_errors` gives their sizes (metres,
+    degrees).
+    """
+    est, gt = np.asarray(pose_est, np.float64), np.asarray(pose_gt, np.float64)
+    return est[:3, 3] - gt[:3, 3], rotation_vector(est[:3, :3] @ gt[:3, :3].T)
+
+
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (ROS order)."""
     R = np.asarray(R, dtype=np.float64)

@@ -1,1 +1,4 @@
-"""Datasets: the 7-Scenes reader, depth registration, synthetic scenes, image and bag I/O."""
+"""Scenes on disk: the 7-Scenes reader, depth registration, synthetic rooms.
+
+Builds on core only; nothing of bag or model (its siblings) or above; no torch, no rclpy.
+"""

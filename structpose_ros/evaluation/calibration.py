@@ -1,14 +1,15 @@
 """Fitting the covariance scales on held-out frames (``structpose calibrate``).
 
 :func:`collect` runs the model over the bags' frames (those the node would publish a pose
-for, i.e. with quality >= ``--min-quality``) and fits the two factors of
-:mod:`structpose_ros.core.covariance` so that 95% of the camera position errors fall inside
-the 95% ellipsoid of ``k_pos S`` and 95% of the rotation errors inside that of
-``k_rot C_rot``. Fit on frames the model was not trained on (a held-out sequence, like the
-ones the robot will see); ``--check BAG`` reports the coverage the factors give on other
-frames, and without it the first half of the frames is fitted and the second half checked.
-``--write`` stores the factors in the checkpoint's ``extra["covariance_scale"]``, where the
-node and ``structpose replay`` pick them up.
+for, i.e. with quality >= ``--min-quality``) and :func:`fit` fits the two factors of
+:mod:`structpose_ros.core.covariance` (with :mod:`structpose_ros.evaluation.covariance_fit`)
+so that 95% of the camera position errors fall inside the 95% ellipsoid of ``k_pos S`` and
+95% of the rotation errors inside that of ``k_rot C_rot``. Fit on frames the model was not
+trained on (a held-out sequence, like the ones the robot will see); ``--check BAG`` reports
+the coverage the factors give on other frames, and without it the first half of the frames
+is fitted and the second half checked. ``--write`` stores the factors in the checkpoint's
+``extra["covariance_scale"]`` (:mod:`structpose_ros.model.covariance_scale`), where the node
+and ``structpose replay`` pick them up.
 """
 
 from __future__ import annotations
@@ -22,17 +23,15 @@ import numpy as np
 
 from structpose_ros.bag.config import DEFAULT_SOURCE, BagSourceConfig
 from structpose_ros.bag.frames import FrameReport
-from structpose_ros.core.covariance import (
-    CHECKPOINT_KEY,
-    DEFAULT_COVARIANCE_SCALE,
-    CalibrationResult,
-    CovarianceScale,
-    calibrate,
-    pose_error_vectors,
-)
+from structpose_ros.core.covariance import DEFAULT_COVARIANCE_SCALE, CovarianceScale
+from structpose_ros.core.geometry import pose_error_vectors
 from structpose_ros.core.robot_frames import RobotFrames
-from structpose_ros.evaluation.replay import Predictor, run_frames
+from structpose_ros.evaluation.covariance_fit import CalibrationResult, calibrate
+from structpose_ros.evaluation.replay import run_frames
 from structpose_ros.model.checkpoint import load_checkpoint, update_extra
+from structpose_ros.model.covariance_scale import CHECKPOINT_KEY, with_covariance_scale
+from structpose_ros.pipeline.config import ProcessorConfig
+from structpose_ros.pipeline.processor import Predictor
 
 #: The fewest check frames, and the share of them inside the 95% ellipsoid, for which fitted
 #: factors are accepted (both blocks).
@@ -69,9 +68,9 @@ def collect(relocalizer: Predictor, bags: list[Path], min_quality: float,
 
     ep, cp, er, cr = [], [], [], []
     for bag in bags:
-        for r in tqdm(run_frames(relocalizer, bag, RobotFrames.identity(),
-                                 DEFAULT_COVARIANCE_SCALE, min_quality, source,
-                                 report=report, need_pose=True),
+        config = ProcessorConfig(RobotFrames.identity(), DEFAULT_COVARIANCE_SCALE, min_quality)
+        for r in tqdm(run_frames(relocalizer, bag, config, source, report=report,
+                                 need_pose=True),
                       desc=f"calibrate {bag.name}", unit="frame", disable=not progress,
                       file=sys.stderr):
             raw = r.decision.raw_covariance
@@ -112,12 +111,7 @@ def write_scale(checkpoint_path: Path, scale: CovarianceScale, solver: str,
                 provenance: dict[str, Any]) -> None:
     """Store the factors of ``solver`` in the checkpoint's extra (rewritten atomically)."""
     extra = load_checkpoint(checkpoint_path).extra
-    stored = extra.get(CHECKPOINT_KEY)
-    per_solver = dict(stored) if isinstance(stored, dict) else {}
-    if "position" in per_solver or "rotation" in per_solver:   # the flat, kabsch-only form
-        per_solver = {"kabsch": {k: per_solver[k] for k in ("position", "rotation")
-                                 if k in per_solver}}
-    per_solver[solver] = {"position": float(scale.position), "rotation": float(scale.rotation)}
+    per_solver = with_covariance_scale(extra, solver, scale)
     calibrations = extra.get("covariance_calibration")
     calibrations = dict(calibrations) if isinstance(calibrations, dict) and \
         "fit_bags" not in calibrations else {}

@@ -23,16 +23,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from structpose_ros.core.covariance import (
-    DEFAULT_COVARIANCE_SCALE,
-    CovarianceScale,
-    fit_covariance_scale,
-    pose_error_vectors,
-)
-from structpose_ros.core.geometry import pose_errors
+from structpose_ros.core.camera import resize_rgb
+from structpose_ros.core.covariance import DEFAULT_COVARIANCE_SCALE, CovarianceScale
+from structpose_ros.core.geometry import pose_error_vectors, pose_errors
 from structpose_ros.core.publish import decide
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation.calibration import MIN_CHECK_FRAMES, CalibrationData, write_scale
+from structpose_ros.evaluation.covariance_fit import fit_covariance_scale
 from structpose_ros.evaluation.metrics import reliability
 from structpose_ros.model.checkpoint import update_extra
 from structpose_ros.model.confidence import (
@@ -43,7 +40,6 @@ from structpose_ros.model.confidence import (
 )
 from structpose_ros.model.relocalizer import Prediction, Relocalizer
 from structpose_ros.training import novel_views as nv
-from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource, SourceFrame
 
 #: Each novel view of the fit is drawn from the training distribution with its shifts and
@@ -234,10 +230,10 @@ def fit_and_store(checkpoint: Path, held: FrameSource, training: FrameSource,
 
     The model goes to ``checkpoint``'s ``extra["confidence"]``, the fit's calibration error
     and feature AUCs to ``extra["confidence_fit"]``; the covariance scales are fitted on the
-    same views (:func:`~structpose_ros.core.covariance.fit_covariance_scale`: views off the
-    path included, so that the published covariance is not only honest next to it) and
-    stored for the solver. Returns printable lines; ValueError without enough views of both
-    outcomes.
+    same views (:func:`~structpose_ros.evaluation.covariance_fit.fit_covariance_scale`:
+    views off the path included, so that the published covariance is not only honest next
+    to it) and stored for the solver. Returns printable lines; ValueError without enough
+    views of both outcomes.
     """
     reloc = Relocalizer(str(checkpoint), device=device, log=lambda _m: None)
     parts = [collect(reloc, held, "validation", progress),

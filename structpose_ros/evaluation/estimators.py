@@ -5,6 +5,7 @@ An estimator is called with an RGB image and its K (any size) and returns an
 trustworthy, NaN when the method has none) and, where the method has them, its 1/8 maps
 for the example figures and per-stage diagnostics, and (structpose with its learned weights
 only) the prediction itself, from which the evaluation takes the publish decision.
+The baselines' estimators (:mod:`structpose_ros.baselines`) answer in the same form.
 """
 
 from __future__ import annotations
@@ -15,11 +16,11 @@ from typing import Protocol
 
 import numpy as np
 
-from structpose_ros.baselines.pnp import PnPConfig, pnp_ransac_pose
-from structpose_ros.core.covariance import CovarianceScale, resolve_covariance_scale
+from structpose_ros.core.covariance import CovarianceScale
 from structpose_ros.core.publish import PosePrediction
 from structpose_ros.model.checkpoint import Checkpoint
 from structpose_ros.model.config import SolverConfig
+from structpose_ros.model.covariance_scale import resolve_covariance_scale
 from structpose_ros.model.relocalizer import Relocalizer
 
 
@@ -52,7 +53,8 @@ class Estimator(Protocol):
         ...
 
 
-def _maps(pred: PosePrediction) -> dict[str, np.ndarray]:
+def prediction_maps(pred: PosePrediction) -> dict[str, np.ndarray]:
+    """The 1/8 maps of a prediction under the names of :attr:`Estimate.maps`."""
     return {"depth_m": pred.depth_m, "scene_coords": pred.scene_coords,
             "cam_coords": pred.cam_coords, "weights": pred.weights,
             "endpoint_error_m": pred.endpoint_error_m,
@@ -91,29 +93,4 @@ class StructposeEstimator:
         pred = self.reloc.predict(rgb, K, uniform_weights=self.uniform_weights,
                                   depth=depth_m if self.measured_depth else None)
         return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
-                        _maps(pred), None if self.uniform_weights else pred)
-
-
-class PnPEstimator:
-    """PnP-RANSAC on the structpose model's predicted scene coordinates (quality: inlier share)."""
-
-    def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
-                 config: PnPConfig | None = None, name: str = "PnP-RANSAC") -> None:
-        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None)
-        self.config = config or PnPConfig()
-        self.name = name
-        self.input_size = self.reloc.input_size
-
-    def __call__(self, rgb: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None = None
-                 ) -> Estimate:
-        """Predict one frame (PnP uses no depth)."""
-        pred = self.reloc.predict(rgb, K)
-        res = pnp_ransac_pose(pred.scene_coords, pred.K_input, self.input_size[0], self.config)
-        maps = _maps(pred)
-        if res.ok:
-            pose = res.pose_cam_to_world
-            maps["endpoint_error_m"] = np.linalg.norm(
-                pred.cam_coords @ pose[:3, :3].T + pose[:3, 3] - pred.scene_coords,
-                axis=-1).astype(np.float32)
-        return Estimate(res.pose_cam_to_world, res.ok, res.inlier_ratio if res.ok else 0.0,
-                        pred.K_input, maps)
+                        prediction_maps(pred), None if self.uniform_weights else pred)

@@ -46,18 +46,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from structpose_ros.core.camera import resize_rgb
 from structpose_ros.core.covariance import (
     FLOOR_STD_M,
     FLOOR_STD_RAD,
     CovarianceScale,
-    calibrate,
-    covariance_coverage,
-    mahalanobis_sq,
-    pose_error_vectors,
     published_block,
 )
 from structpose_ros.core.geometry import (
     output_intrinsics,
+    pose_error_vectors,
     pose_errors,
     resize_intrinsics,
     rotation_to_quaternion,
@@ -66,6 +64,11 @@ from structpose_ros.core.geometry import (
 from structpose_ros.core.publish import DEFAULT_MIN_QUALITY, decide
 from structpose_ros.core.robot_frames import RobotFrames
 from structpose_ros.evaluation import metrics as mt
+from structpose_ros.evaluation.covariance_fit import (
+    calibrate,
+    covariance_coverage,
+    mahalanobis_sq,
+)
 from structpose_ros.evaluation.estimators import Estimate, Estimator
 from structpose_ros.evaluation.plots import (
     ExampleFrame,
@@ -75,7 +78,6 @@ from structpose_ros.evaluation.plots import (
 )
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.training import targets as tg
-from structpose_ros.training.dataset import resize_rgb
 from structpose_ros.training.sources import FrameSource, SourceFrame
 
 FRAME_COLUMNS = ["frame", "stamp_ns", "ok", "position_error_m", "rotation_error_deg", "quality",

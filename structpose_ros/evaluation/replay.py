@@ -1,51 +1,41 @@
 """The node's work offline: a checkpoint over every frame of a bag, without a ROS graph.
 
-:func:`run_frames` runs :class:`~structpose_ros.model.relocalizer.Relocalizer` over the frames
-of a bag (as :func:`~structpose_ros.bag.frames.read_frames` pairs them) and decides for each,
-with the node's own :func:`~structpose_ros.core.publish.decide`, what the node would publish,
-so a frame replayed here and one sent through the node give the same pose.
-:func:`summarise` scores the published poses against the bag's ground truth.
-``structpose replay`` (:mod:`structpose_ros.tools.replay`) writes them into a bag; ``structpose
-calibrate`` fits the covariance scales on them.
+:func:`run_frames` hands every frame of a bag (its messages, as
+:func:`~structpose_ros.bag.frames.read_frame_messages` pairs them) to the node's own
+:class:`~structpose_ros.pipeline.processor.FrameProcessor`, so a frame replayed here and one
+sent through the node get the same decision, reason and pose; a frame the node would refuse
+(a bad message, a distortion it does not undo, a low quality) is a refused
+:class:`FrameResult` with the node's reason, and the replay goes on. :func:`summarise` scores
+the published poses against the bag's ground truth. ``structpose replay``
+(:mod:`structpose_ros.tools.replay`) writes them into a bag; ``structpose calibrate`` fits the
+covariance scales on them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
 from structpose_ros.bag.config import DEFAULT_SOURCE, BagSourceConfig
-from structpose_ros.bag.frames import FrameReport, read_frames
-from structpose_ros.core.camera import Rectifier, has_distortion
-from structpose_ros.core.covariance import (
-    CovarianceScale,
-    covariance_coverage,
-    pose_error_vectors,
-)
-from structpose_ros.core.gate import ConsistencyGate, GateConfig
-from structpose_ros.core.geometry import pose_errors
-from structpose_ros.core.publish import PosePrediction, PublishDecision, decide
+from structpose_ros.bag.frames import FrameReport, read_frame_messages
+from structpose_ros.core.geometry import pose_error_vectors, pose_errors
+from structpose_ros.core.publish import PosePrediction, PublishDecision
 from structpose_ros.core.robot_frames import RobotFrames, RobotPose
 from structpose_ros.evaluation import metrics as mt
-
-
-class Predictor(Protocol):
-    """What :func:`run_frames` calls (a :class:`~structpose_ros.model.relocalizer.Relocalizer`)."""
-
-    def predict(self, rgb: np.ndarray, K: np.ndarray, *,  # noqa: D102
-                depth: np.ndarray | None = None) -> PosePrediction:
-        ...
+from structpose_ros.evaluation.covariance_fit import covariance_coverage
+from structpose_ros.pipeline.config import ProcessorConfig
+from structpose_ros.pipeline.processor import FrameProcessor, Predictor
 
 
 @dataclass
 class FrameResult:
-    """One bag frame through the model: what was predicted, decided and what is true.
+    """One bag frame through the frame processor: what was predicted, decided, and is true.
 
-    ``prediction`` None when the frame was refused before the model ran (``distortion``);
+    ``prediction`` None when the frame was refused before the model ran;
     ``decision.pose`` the published poses (None when refused, ``reason`` says why);
     ``gt`` the bag's camera-to-scene pose (None when the bag has none).
     """
@@ -63,50 +53,34 @@ class FrameResult:
         return self.decision.reason
 
 
-def run_frames(relocalizer: Predictor, bag: str | Path, frames: RobotFrames,
-               covariance_scale: CovarianceScale, min_quality: float,
-               source: BagSourceConfig = DEFAULT_SOURCE, rectify_images: bool = False,
-               report: FrameReport | None = None, need_pose: bool = False,
-               measured_depth: bool = False, gate: GateConfig | None = None
+def run_frames(predictor: Predictor, bag: str | Path, config: ProcessorConfig,
+               source: BagSourceConfig = DEFAULT_SOURCE, report: FrameReport | None = None,
+               need_pose: bool = False, measured_depth: bool = False
                ) -> Iterator[FrameResult]:
     """:class:`FrameResult` of every frame of ``bag``, in bag order.
 
-    Frames and ground truth come as :func:`~structpose_ros.bag.frames.read_frames` gives
-    them; a damaged bag gives the frames before the damage, noted in ``report``.
+    Frames and ground truth come as :func:`~structpose_ros.bag.frames.read_frame_messages`
+    gives them; a damaged bag gives the frames before the damage, noted in ``report``.
     ``need_pose``: only frames with ground truth (an error without any). ``measured_depth``:
-    RGB-D, the bag's depth (paired by stamp) replaces the predicted one where valid, and a
-    frame without depth is posed from RGB alone, as the node does; otherwise depth is not
-    read. ``gate``: the node's consistency gate on the published poses (its ``odom`` mode
-    takes the bag's ground truth as ideal odometry: an upper bound of what odometry gives).
+    RGB-D, the bag's depth (paired by stamp, each depth image once) replaces the predicted one
+    where valid, and a frame without usable depth is posed from RGB alone, as the node does;
+    otherwise depth is not read. The gate's ``odom`` mode takes the bag's ground truth as
+    ideal odometry (an upper bound of what odometry gives).
     """
-    rectifier = Rectifier()
-    checker = ConsistencyGate(gate) if gate is not None else None
-    for frame in read_frames(bag, source, report, need_pose=need_pose,
-                             depth="expected" if measured_depth else "ignore",
-                             keep_damaged=True):
-        rgb = frame.rgb
-        if has_distortion(frame.D):
-            if not rectify_images:
-                yield FrameResult(frame.stamp_ns, frame.frame_id, None, PublishDecision(
-                    None, None, "distortion", "non-zero distortion and rectify is off"),
-                    frame.pose_cam_to_world)
-                continue
-            rgb = rectifier.rgb(rgb, frame.K, frame.D, frame.distortion_model)
-        depth = frame.depth_m if measured_depth else None
-        if depth is not None and has_distortion(frame.D):
-            depth = rectifier.depth(depth, frame.K, frame.D, frame.distortion_model)
-        pred = relocalizer.predict(rgb, frame.K, depth=depth)
-        decision = decide(pred, frames, covariance_scale, min_quality)
-        gated = None
-        if checker is not None and decision.pose is not None:
-            gt = frame.pose_cam_to_world
-            odom = frames.base_in_map(gt) if gt is not None else None
-            passed, why = checker.check(decision.pose.base_in_map, odom)
-            if not passed:
-                gated = decision.pose
-                decision = PublishDecision(None, None, "inconsistent", why)
-        yield FrameResult(frame.stamp_ns, frame.frame_id, pred, decision,
-                          frame.pose_cam_to_world, gated)
+    processor = FrameProcessor(predictor, config)
+    for frame in read_frame_messages(bag, source, report, need_pose=need_pose,
+                                     depth="expected" if measured_depth else "ignore",
+                                     keep_damaged=True):
+        gt = frame.pose_cam_to_world
+        odom = config.frames.base_in_map(gt) if gt is not None else None
+        out = processor.run(frame.image, frame.camera_info, frame.depth, odom)
+        yield FrameResult(out.stamp_ns, out.frame_id, out.prediction, out.decision, gt,
+                          out.gated)
+
+
+def refusals(results: Iterable[FrameResult]) -> Counter[str]:
+    """How many frames were refused, per reason (``low_quality``, ``encoding``, ...)."""
+    return Counter(r.reason for r in results if r.reason)
 
 
 @dataclass

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 import torch
 
+from structpose_ros.core.camera import resize_rgb
 from structpose_ros.core.geometry import output_intrinsics, resize_intrinsics
 from structpose_ros.core.grid import block_median_depth
 from structpose_ros.model import quantize
@@ -181,10 +181,7 @@ class Relocalizer:
         h, w = _check_rgb(rgb)
         K = check_intrinsics(K)
         size = self.input_size
-        if (w, h) != size:
-            shrink = w > size[0] or h > size[1]
-            rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink
-                             else cv2.INTER_LINEAR)
+        rgb = resize_rgb(rgb, size)
         K_input = resize_intrinsics(K, (w, h), size)
         image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255
         return image, K_input

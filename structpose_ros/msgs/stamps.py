@@ -5,9 +5,7 @@ Stamps are integer nanoseconds since the epoch of the clock used (``sec`` + ``na
 
 from __future__ import annotations
 
-from typing import Any
-
-from structpose_ros.msgs.types import HeaderLike, StampLike, Time, make_message
+from structpose_ros.msgs.types import HeaderLike, StampLike
 
 NS_PER_S = 1_000_000_000
 
@@ -23,11 +21,6 @@ def fill_stamp(stamp: StampLike, stamp_ns: int) -> StampLike:
         raise ValueError(f"stamp {stamp_ns} ns is negative")
     stamp.sec, stamp.nanosec = divmod(int(stamp_ns), NS_PER_S)
     return stamp
-
-
-def ns_to_stamp(stamp_ns: int, msg_factory: Any = None) -> Any:
-    """A ``builtin_interfaces/Time`` (``msg_factory`` as in :mod:`structpose_ros.msgs.types`)."""
-    return fill_stamp(make_message(msg_factory, Time), stamp_ns)
 
 
 def set_header(header: HeaderLike, stamp_ns: int, frame_id: str) -> None:

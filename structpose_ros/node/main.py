@@ -17,7 +17,7 @@ def _wants_help(args: list[str]) -> bool:
 
 
 def main(args: list[str] | None = None, lifecycle: bool = False) -> int:
-    """Run the relocalize node (see :mod:`structpose_ros.node.relocalize`)."""
+    """Run the relocalize node (see :mod:`structpose_ros.node.relocalize`); its exit code."""
     argv = sys.argv[1:] if args is None else args
     name = "relocalize_lifecycle" if lifecycle else "relocalize"
     if _wants_help(argv):
@@ -33,7 +33,7 @@ def main(args: list[str] | None = None, lifecycle: bool = False) -> int:
     from structpose_ros.core.environment import prepare_process
 
     prepare_process()
-    from structpose_ros.node.relocalize import run
+    from structpose_ros.node.nodes import run
 
     code = run(args, lifecycle=lifecycle)
     # The node is destroyed and rclpy shut down. The interpreter's own finalisation (torch's

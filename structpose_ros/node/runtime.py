@@ -63,18 +63,21 @@ class StampedStore(Generic[T]):
             self._items.append((stamp_ns, item))
             self._cond.notify_all()
 
-    def nearest(self, stamp_ns: int, tolerance_ns: int, wait_s: float = 0.0
-                ) -> tuple[int, T] | None:
+    def nearest(self, stamp_ns: int, tolerance_ns: int, wait_s: float = 0.0,
+                take: bool = False) -> tuple[int, T] | None:
         """(stamp, message) nearest ``stamp_ns`` within ``tolerance_ns``, or None.
 
         Waits up to ``wait_s`` for one to arrive when none is there yet (a depth image
-        often arrives just after its colour image).
+        often arrives just after its colour image). ``take``: the message found is removed,
+        so it serves one frame only (depth, as a bag's frames pair it).
         """
         deadline = time.monotonic() + wait_s
         with self._cond:
             while True:
                 best = min(self._items, key=lambda it: abs(it[0] - stamp_ns), default=None)
                 if best is not None and abs(best[0] - stamp_ns) <= tolerance_ns:
+                    if take:
+                        self._items.remove(best)
                     return best
                 newest = self._items[-1][0] if self._items else None
                 left = deadline - time.monotonic()

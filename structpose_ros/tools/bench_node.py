@@ -4,8 +4,9 @@ The node runs in a process of its own (as on a robot); this process is the camer
 pose consumer. Two phases, with the same checkpoint and images:
 
 1. *Sequential* (``--sequential`` frames): publish one frame, wait for its pose, repeat.
-   End-to-end latency (publish -> pose received) against ``Relocalizer.predict`` alone on
-   the same frames in this process, run after the node phase on the idle machine, and
+   End-to-end latency (publish -> pose received) against the node's frame processor
+   (:class:`~structpose_ros.pipeline.processor.FrameProcessor`: decode, model, decision)
+   alone on the same messages in this process, run while the node idles, and
    against the model time the node itself measured (``model_latency_ms_mean`` on
    /diagnostics). Node overhead = median end-to-end - median model time; the target is at
    most max(5 ms, 5% of the model time).
@@ -31,13 +32,15 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from structpose_ros.evaluation.replay import Predictor
 from structpose_ros.node.runtime import WindowSummary
-from structpose_ros.testing.processes import NodeProcess, ros_args, ros_environment
+from structpose_ros.tools.processes import NodeProcess, ros_args, ros_environment
+
+if TYPE_CHECKING:
+    from structpose_ros.pipeline.processor import FrameProcessor
 
 NS = "/bench"
 IMAGE, INFO = f"{NS}/camera/image", f"{NS}/camera/camera_info"
@@ -69,6 +72,7 @@ def _frames(args: argparse.Namespace, K_train: np.ndarray, train_size: tuple[int
     """Up to 30 RGB images of the requested size and their K."""
     import cv2
 
+    from structpose_ros.core.camera import resize_rgb
     from structpose_ros.core.geometry import resize_intrinsics
 
     size = (args.width, args.height)
@@ -79,7 +83,7 @@ def _frames(args: argparse.Namespace, K_train: np.ndarray, train_size: tuple[int
         K = np.eye(3)
         for frame in read_frames(args.bag):
             K = resize_intrinsics(frame.K, (frame.width, frame.height), size)
-            images.append(cv2.resize(frame.rgb, size, interpolation=cv2.INTER_AREA))
+            images.append(resize_rgb(frame.rgb, size))
             if len(images) == 30:
                 break
         if not images:
@@ -97,10 +101,10 @@ def _summary(values: list[float]) -> dict[str, float]:
     return WindowSummary.of(values).as_dict()
 
 
-class _Camera:
-    """Publishes the prepared frames through the client, one new stamp each (1 ms apart)."""
+class _Messages:
+    """The camera's messages: a CameraInfo, one Image per frame and the depth Image."""
 
-    def __init__(self, client: Any, images: list[np.ndarray], K: np.ndarray,
+    def __init__(self, images: list[np.ndarray], K: np.ndarray,
                  depth: np.ndarray | None = None) -> None:
         from sensor_msgs.msg import CameraInfo, Image
 
@@ -108,13 +112,21 @@ class _Camera:
         from structpose_ros.msgs.images import numpy_to_image
 
         h, w = images[0].shape[:2]
-        self.client = client
         self.info = camera_info(K, w, h, 0, "camera_optical_frame", msg_factory=CameraInfo)
-        self.msgs = [numpy_to_image(img, "rgb8", Image, stamp=0,
-                                    frame_id="camera_optical_frame") for img in images]
+        self.images = [numpy_to_image(img, "rgb8", Image, stamp=0,
+                                      frame_id="camera_optical_frame") for img in images]
         self.depth = None if depth is None else numpy_to_image(
             depth, "32FC1", Image, stamp=0, frame_id="camera_optical_frame")
-        self.depth_pub = None if depth is None else client.publisher(Image, DEPTH)
+
+
+class _Camera:
+    """Publishes the messages through the client, one new stamp each (1 ms apart)."""
+
+    def __init__(self, client: Any, msgs: _Messages) -> None:
+        from sensor_msgs.msg import Image
+
+        self.client, self.msgs = client, msgs
+        self.depth_pub = None if msgs.depth is None else client.publisher(Image, DEPTH)
         self.stamp_ns = 1_000_000_000
 
     def send(self, i: int) -> tuple[int, float]:
@@ -122,26 +134,33 @@ class _Camera:
         from structpose_ros.msgs.stamps import fill_stamp
 
         self.stamp_ns += 1_000_000
-        msg = self.msgs[i % len(self.msgs)]
-        fill_stamp(self.info.header.stamp, self.stamp_ns)
+        msgs = self.msgs
+        msg = msgs.images[i % len(msgs.images)]
+        fill_stamp(msgs.info.header.stamp, self.stamp_ns)
         fill_stamp(msg.header.stamp, self.stamp_ns)
-        self.client.info_pub.publish(self.info)
-        if self.depth is not None and self.depth_pub is not None:
-            fill_stamp(self.depth.header.stamp, self.stamp_ns)
-            self.depth_pub.publish(self.depth)
+        self.client.info_pub.publish(msgs.info)
+        if msgs.depth is not None and self.depth_pub is not None:
+            fill_stamp(msgs.depth.header.stamp, self.stamp_ns)
+            self.depth_pub.publish(msgs.depth)
         sent = time.monotonic()
         self.client.image_pub.publish(msg)
         return self.stamp_ns, sent
 
 
-def _predict_alone(relocalizer: Predictor, images: list[np.ndarray], K: np.ndarray, count: int,
-                   depth: np.ndarray | None = None) -> list[float]:
-    """Milliseconds of ``count`` predict calls in this process (after 3 warm-up calls)."""
+def _process_alone(processor: FrameProcessor, msgs: _Messages, count: int) -> list[float]:
+    """Milliseconds of ``count`` frames through the node's frame processor in this process.
+
+    Decode, model and decision: what the node does between DDS in and out (after 3 warm-up
+    frames).
+    """
     times = []
     for i in range(count + 3):
         t0 = time.perf_counter()
-        relocalizer.predict(images[i % len(images)], K, depth=depth)
+        out = processor.run(msgs.images[i % len(msgs.images)], msgs.info, msgs.depth)
         times.append((time.perf_counter() - t0) * 1e3)
+        if out.prediction is None:
+            raise RuntimeError(f"the frame processor refused a frame: {out.reason} "
+                               f"({out.decision.detail})")
     return times[3:]
 
 
@@ -181,7 +200,7 @@ def _sequential_phase(args: argparse.Namespace, client: Any, camera: _Camera,
 
 def _print_sequential(count: int, r: dict[str, Any]) -> None:
     print(f"sequential, {count} frames: end-to-end p50 {r['end_to_end_ms']['p50']:.1f} ms, "
-          f"predict alone p50 {r['predict_ms']['p50']:.1f} ms (node's own model time "
+          f"frame processor alone p50 {r['predict_ms']['p50']:.1f} ms (node's own model time "
           f"{r['node_model_ms_mean']:.1f} ms): overhead {r['overhead_ms_vs_predict']:.1f} ms "
           f"({r['overhead_ms_vs_node_model_time']:.1f} ms vs the node's model time); target "
           f"<= {r['target_ms']:.1f} ms: {'met' if r['meets_target'] else 'NOT met'}",
@@ -247,11 +266,16 @@ def run(args: argparse.Namespace) -> int:
         os.environ[key] = env[key]
     import rclpy
 
+    from structpose_ros.model.covariance_scale import resolve_covariance_scale
     from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.node.config import NodeConfig
     from structpose_ros.node.relocalize import READY_TEXT
-    from structpose_ros.testing.ros_client import RelocalizeClient
+    from structpose_ros.pipeline.processor import FrameProcessor
+    from structpose_ros.tools.ros_client import RelocalizeClient
 
     relocalizer = Relocalizer(args.checkpoint, args.device)
+    scale, _ = resolve_covariance_scale(0.0, 0.0, relocalizer.checkpoint.extra,
+                                        relocalizer.solver.name)
     images, K = _frames(args, relocalizer.camera.K, relocalizer.input_size)
     h, w = images[0].shape[:2]
     log = Path(tempfile.mkdtemp(prefix="structpose_bench_")) / "node.log"
@@ -273,10 +297,13 @@ def run(args: argparse.Namespace) -> int:
         proc.wait_ready(READY_TEXT, 120)
         # the model alone, in this process, while the node idles (and before this process
         # spins an executor of its own)
-        predict_ms = _predict_alone(relocalizer, images, K, args.sequential, depth)
+        msgs = _Messages(images, K, depth)
+        processor = FrameProcessor(relocalizer, NodeConfig.from_parameters(params)
+                                   .processor_config(scale, relocalizer.camera))
+        predict_ms = _process_alone(processor, msgs, args.sequential)
         client = RelocalizeClient(f"{NS}/relocalize", IMAGE, INFO, queue_depth=1000)
         client.wait_connected(30)
-        camera = _Camera(client, images, K, depth)
+        camera = _Camera(client, msgs)
         rss_start = proc.rss_bytes()
         result: dict[str, Any] = {"image_size": [w, h],
                                   "model_input": list(relocalizer.input_size),

@@ -109,7 +109,7 @@ def _record_node_run(args: argparse.Namespace, model: Path, test_bag: Path, out:
 
     from structpose_ros.bag.reader import bag_topics
     from structpose_ros.node.relocalize import READY_TEXT
-    from structpose_ros.testing.processes import NodeProcess, ros_args
+    from structpose_ros.tools.processes import NodeProcess, ros_args
     from structpose_ros.tools.record import Recorder
 
     for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
@@ -246,7 +246,7 @@ def _export_debug_png(node_bag: Path, folder: Path, count: int = 3) -> list[Path
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo; 0 when every step worked and node and replay agree."""
-    from structpose_ros.testing.processes import ros_environment
+    from structpose_ros.tools.processes import ros_environment
 
     start = time.monotonic()
     out = args.out.resolve()

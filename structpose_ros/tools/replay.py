@@ -130,8 +130,8 @@ def run(args: argparse.Namespace) -> int:
 
     from structpose_ros.bag.frames import FrameReport
     from structpose_ros.bag.reader import BagError
-    from structpose_ros.core.covariance import resolve_covariance_scale
     from structpose_ros.model.checkpoint import CheckpointError
+    from structpose_ros.model.covariance_scale import resolve_covariance_scale
     from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.node.config import ConfigError
 
@@ -157,11 +157,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"structpose replay: cannot write {args.out}: {err}", file=sys.stderr)
         return 1
     try:
-        for result in tqdm(run_frames(relocalizer, args.bag, frames, scale, config.min_quality,
-                                      bag_config_from_args(args), config.rectify, report,
-                                      measured_depth=args.measured_depth,
-                                      gate=config.gate_config()
-                                      if config.gate != "off" else None),
+        processor_config = config.processor_config(scale, relocalizer.camera)
+        for result in tqdm(run_frames(relocalizer, args.bag, processor_config,
+                                      bag_config_from_args(args), report,
+                                      measured_depth=args.measured_depth),
                            desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
             write_result(writer, result, config, frames, debug)
             result.prediction = None  # keep memory flat: the summary needs poses only

@@ -27,11 +27,11 @@ import hashlib
 from dataclasses import dataclass
 from typing import Any, Callable
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from structpose_ros.core.camera import resize_rgb
 from structpose_ros.core.geometry import resize_intrinsics, scene_coordinates
 from structpose_ros.training import augment as aug
 from structpose_ros.training import novel_views as nv
@@ -41,16 +41,6 @@ from structpose_ros.training.sources import FrameSource, SourceError, SourceFram
 
 #: Luminance weights (Rec. 601) used by the saturation jitter.
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-
-
-def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Resize an RGB image to ``size`` (width, height) as the Relocalizer does at run time."""
-    h, w = rgb.shape[:2]
-    if (w, h) == tuple(size):
-        return rgb
-    shrink = w > size[0] or h > size[1]
-    return cv2.resize(rgb, tuple(size), interpolation=cv2.INTER_AREA if shrink
-                      else cv2.INTER_LINEAR)
 
 
 @dataclass

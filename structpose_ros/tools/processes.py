@@ -1,8 +1,8 @@
 """Run a ROS 2 node as a child process and wait for it to be ready (no rclpy import).
 
-Used by the tests, ``structpose demo`` and ``structpose bench node`` to start ``relocalize``
-(and the player and recorder) in processes of their own, as on a robot, talking over DDS
-on the loopback interface only.
+Shipped with the tools: ``structpose demo`` and ``structpose bench node`` start
+``relocalize`` (and the player and recorder) with it in processes of their own, as on a
+robot, talking over DDS on the loopback interface only; the node tests use it too.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ FASTDDS_LARGE_DATA_PROFILE = """\
 <!-- Fast DDS (rmw_fastrtps_cpp, ROS 2 Jazzy) profile for large images on one machine:
      shared memory with 16 MiB segments for data, UDPv4 on 127.0.0.1 for discovery.
      Use: export FASTRTPS_DEFAULT_PROFILES_FILE=<this file>, for the camera driver and the
-     relocalize node alike. Generated from structpose_ros/testing/processes.py. -->
+     relocalize node alike. Generated from structpose_ros/tools/processes.py. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>

@@ -1,7 +1,8 @@
 """A client of the relocalize node over real DDS: sends frames, collects what it publishes.
 
-Used by the node tests and ``structpose bench node``; it owns an rclpy node and an executor
-spinning in a background thread. Receive times are ``time.monotonic()`` seconds.
+Shipped with the tools for ``structpose bench node``, and the node tests' peer; it owns an
+rclpy node and an executor spinning in a background thread. Receive times are
+``time.monotonic()`` seconds.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from structpose_ros.msgs import topics as tp
 from structpose_ros.msgs.builders import camera_info
-from structpose_ros.msgs.images import encode_compressed, numpy_to_image
+from structpose_ros.msgs.images import encode_compressed, encode_compressed_depth, numpy_to_image
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.node.qos import RELIABLE_10, reliable
 
@@ -138,7 +139,16 @@ class RelocalizeClient:
 
     def send_depth(self, depth_m: np.ndarray, stamp_ns: int, frame_id: str, topic: str,
                    encoding: str = "32FC1") -> None:
-        """Publish a depth image on ``topic``: 32FC1 metres (NaN invalid) or 16UC1 mm (0)."""
+        """Publish a depth image on ``topic``: 32FC1 metres (NaN invalid) or 16UC1 mm (0).
+
+        ``compressedDepth``: a CompressedImage (16UC1 mm in a PNG) on
+        ``<topic>/compressedDepth``, as compressed_depth_image_transport names it.
+        """
+        if encoding == "compressedDepth":
+            self.publisher(CompressedImage, f"{topic}/compressedDepth").publish(
+                encode_compressed_depth(depth_m, CompressedImage, stamp=stamp_ns,
+                                        frame_id=frame_id))
+            return
         if topic not in self._extra_pubs:
             self._extra_pubs[topic] = self.node.create_publisher(Image, topic, RELIABLE_10)
         arr = depth_m.astype(np.float32) if encoding == "32FC1" else \

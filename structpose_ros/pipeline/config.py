@@ -1,0 +1,30 @@
+"""The frame processor's settings (no torch: the node's parameter module builds them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from structpose_ros.core.camera import CameraModel
+from structpose_ros.core.covariance import CovarianceScale
+from structpose_ros.core.gate import GateConfig
+from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
+from structpose_ros.core.robot_frames import RobotFrames
+
+
+@dataclass(frozen=True)
+class ProcessorConfig:
+    """The frame processor's settings (the node's parameters of the same names).
+
+    ``frames``: scene -> map and camera -> base; ``covariance_scale``: the published
+    covariance's factors; ``camera``: the training camera the live one is compared with
+    (None: not compared); ``intrinsics_tolerance``: see
+    :func:`~structpose_ros.core.camera.camera_mismatch`.
+    """
+
+    frames: RobotFrames
+    covariance_scale: CovarianceScale
+    min_quality: float = DEFAULT_MIN_QUALITY
+    rectify: bool = False
+    camera: CameraModel | None = None
+    intrinsics_tolerance: float = 0.05
+    gate: GateConfig = field(default_factory=GateConfig)
