@@ -134,6 +134,8 @@ class Relocalization:
         self.worker: threading.Thread | None = None
         self.buffer: NewestFrameBuffer[_Job] = NewestFrameBuffer()
         self.active = False
+        #: Held while the worker publishes a frame's messages.
+        self.publishing = threading.Lock()
         node.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _processor_config(self, config: NodeConfig) -> ProcessorConfig:
@@ -168,7 +170,8 @@ class Relocalization:
 
     def deactivate(self) -> None:
         """Stop taking frames and publishing (the model stays loaded)."""
-        self.active = False
+        with self.publishing:
+            self.active = False
         self.requests.fulfil_none("the node is shutting down or inactive")
         self.intake.unsubscribe()
         if self.trigger is not None:
@@ -266,8 +269,13 @@ class Relocalization:
             self._reject(out.reason, out.decision.detail, out.frame_id)
             return
         stats.count_processed(out.times_ms["model"], out.prediction.quality)
-        if not self.active:
-            return
+        with self.publishing:  # deactivate waits for it: no publisher is used once destroyed
+            if self.active:
+                self._publish(out, job)
+
+    def _publish(self, out: FrameOutcome, job: _Job) -> None:
+        assert out.prediction is not None
+        config, stats, stamp_ns = self.config, self.stats, out.stamp_ns
         t0 = time.perf_counter()
         self.outputs.publish_debug(out.prediction, stamp_ns, out.frame_id, config)
         stats.add_stage_time("debug", (time.perf_counter() - t0) * 1e3)
