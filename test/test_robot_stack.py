@@ -204,6 +204,7 @@ def test_diagnostics_are_ok_while_poses_are_published(stack_node, relocalizer):
     assert d["_level"] == "0" and d["_message"] == "ok", d
 
 
+@pytest.mark.e2e  # a timed sequence of DDS messages: run alone, not beside other workers
 def test_gate_and_automatic_initial_pose(tmp_path, checkpoint, relocalizer):
     """Gate odom (k=3) and the automatic initial pose.
 
