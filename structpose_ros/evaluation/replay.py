@@ -23,34 +23,21 @@ import numpy as np
 from structpose_ros.bag.config import DEFAULT_SOURCE, BagSourceConfig
 from structpose_ros.bag.frames import FrameReport, read_frame_messages
 from structpose_ros.core.geometry import pose_error_vectors, pose_errors
-from structpose_ros.core.publish import PosePrediction, PublishDecision
 from structpose_ros.core.robot_frames import RobotFrames, RobotPose
 from structpose_ros.evaluation import metrics as mt
 from structpose_ros.evaluation.covariance_fit import covariance_coverage
 from structpose_ros.pipeline.config import ProcessorConfig
-from structpose_ros.pipeline.processor import FrameProcessor, Predictor
+from structpose_ros.pipeline.processor import FrameOutcome, FrameProcessor, Predictor
 
 
 @dataclass
-class FrameResult:
-    """One bag frame through the frame processor: what was predicted, decided, and is true.
+class FrameResult(FrameOutcome):
+    """One bag frame through the frame processor, with the bag's ground truth.
 
-    ``prediction`` None when the frame was refused before the model ran;
-    ``decision.pose`` the published poses (None when refused, ``reason`` says why);
-    ``gt`` the bag's camera-to-scene pose (None when the bag has none).
+    ``gt``: the camera-to-scene pose at the frame's stamp (None when the bag has none).
     """
 
-    stamp_ns: int
-    frame_id: str
-    prediction: PosePrediction | None
-    decision: PublishDecision
-    gt: np.ndarray | None
-    gated: RobotPose | None = None  # the pose the consistency gate refused, if it did
-
-    @property
-    def reason(self) -> str:
-        """"" for a published frame, else why it was refused."""
-        return self.decision.reason
+    gt: np.ndarray | None = None
 
 
 def run_frames(predictor: Predictor, bag: str | Path, config: ProcessorConfig,
@@ -74,8 +61,7 @@ def run_frames(predictor: Predictor, bag: str | Path, config: ProcessorConfig,
         gt = frame.pose_cam_to_world
         odom = config.frames.base_in_map(gt) if gt is not None else None
         out = processor.run(frame.image, frame.camera_info, frame.depth, odom)
-        yield FrameResult(out.stamp_ns, out.frame_id, out.prediction, out.decision, gt,
-                          out.gated)
+        yield FrameResult(**vars(out), gt=gt)
 
 
 def refusals(results: Iterable[FrameResult]) -> Counter[str]:

@@ -165,8 +165,11 @@ class FrameProcessor:
 
     def admit(self, image: ImageLike | CompressedImageLike, info: CameraInfoLike
               ) -> Admitted:
-        """The frame's calibration, or FrameRejected: step 1 of the module docstring."""
-        check_message(image)
+        """The frame's calibration, or FrameRejected: step 1 of the module docstring.
+
+        The message itself has passed :func:`check_message` (the node runs it as an image
+        arrives, before its CameraInfo may have; :meth:`run` runs both).
+        """
         frame_id = str(image.header.frame_id)
         if is_compressed(image):
             width, height = int(info.width), int(info.height)
@@ -234,6 +237,7 @@ class FrameProcessor:
             odom: np.ndarray | None = None) -> FrameOutcome:
         """:meth:`admit` then :meth:`process`; a refusal of either is the outcome."""
         try:
+            check_message(image)
             job = self.admit(image, info)
         except FrameRejected as err:
             return _refused(stamp_to_ns(image.header.stamp), str(image.header.frame_id),

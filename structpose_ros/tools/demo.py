@@ -215,7 +215,7 @@ def _bag_results(bag: Path, gt: dict[int, np.ndarray]) -> list[FrameResult]:
         rp = None
         if stamp in poses and stamp in covs:
             rp = RobotPose(poses[stamp], covs[stamp][0], covs[stamp][1], float("nan"))
-        out.append(FrameResult(stamp, "", None, PublishDecision(rp, None), pose_gt))
+        out.append(FrameResult(stamp, "", PublishDecision(rp, None), gt=pose_gt))
     return out
 
 
