@@ -42,7 +42,11 @@ def _module_temp_folders_removed(request, tmp_path_factory):
 
 
 def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0) -> Path:
-    """Save an untrained (seeded) network as a checkpoint: real file, real loader."""
+    """Save an untrained (seeded) network as a checkpoint: real file, real loader.
+
+    Stored as model.pt is (large tensors in float16, ~46 MB instead of ~91 MB: the suite's
+    three workers hold several at once on CI machines with little disk).
+    """
     import numpy as np
     import torch
 
@@ -57,7 +61,8 @@ def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int =
     net.set_scene_statistics([0.5, -0.2, 1.0], 2.0)
     K = resize_intrinsics(np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]]),
                           (640, 480), (width, height))
-    return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test"})
+    return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test"},
+                           half=True)
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ reads equals the written trajectory to 1 mm / 0.01 deg.
 """
 
 import csv
+import shutil
 import subprocess
 import sys
 
@@ -51,6 +52,7 @@ def models(bags, tmp_path_factory):
     for storage, (bag, _) in bags.items():
         run = tmp_path_factory.mktemp(f"train_{storage}")
         assert main(["train", str(bag), str(run), *SOURCE, *TINY_TRAINING]) == 0
+        shutil.rmtree(run / "checkpoints")   # ~270 MB, not needed: the tests use model.pt
         out[storage] = run / "model.pt"
     return out
 

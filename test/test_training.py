@@ -1,6 +1,8 @@
 """Training: targets, augmentation, configuration, both stages, resume."""
 
+import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +29,26 @@ REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return write_tiny_scene(tmp_path_factory.mktemp("scene") / "room")
+
+
+def _link(checkpoint, folder):
+    """Hard-link ``checkpoint`` into ``folder``.
+
+    An epoch checkpoint is ~270 MB; a resume only reads it and writes new files beside it.
+    """
+    os.link(checkpoint, Path(folder) / Path(checkpoint).name)
+
+
+def _link_or_copy(src, dst):
+    """Link a checkpoint, copy any other file (copytree's copy_function).
+
+    A resume rewrites config.yaml and the CSVs in place, so they must not be shared.
+    """
+    if str(src).endswith(".pt"):
+        os.link(src, dst)
+    else:
+        shutil.copy2(src, dst)
+    return dst
 
 
 def _data(scene, cfg, split="train"):
@@ -457,11 +479,14 @@ def test_resume_continues_bit_identically(scene, tmp_path):
     data = _data(scene, cfg)
     quiet = {"progress": False, "log": lambda m: None}
     whole = Trainer(cfg, data, tmp_path / "whole", **quiet).run()
-    # An interrupted run: only its first epoch checkpoint survived.
+    # An interrupted run: only its first epoch checkpoint survived (the others go: each
+    # epoch checkpoint is ~270 MB).
     (tmp_path / "cut" / "checkpoints").mkdir(parents=True)
-    shutil.copy(tmp_path / "whole" / "checkpoints" / "stage1-epoch0001.pt",
+    shutil.move(tmp_path / "whole" / "checkpoints" / "stage1-epoch0001.pt",
                 tmp_path / "cut" / "checkpoints")
-    resumed = Trainer(cfg, data, tmp_path / "cut", **quiet).run(resume=True)
+    shutil.rmtree(tmp_path / "whole" / "checkpoints")
+    resumed = Trainer(cfg.replace(keep_checkpoints=1), data, tmp_path / "cut",
+                      **quiet).run(resume=True)
     a = load_checkpoint(whole.model_path).state_dict
     b = load_checkpoint(resumed.model_path).state_dict
     assert a.keys() == b.keys()
@@ -478,10 +503,12 @@ def test_resume_from_a_complete_geometry_stage_may_change_the_pose_stage(scene, 
     data = _data(scene, cfg)
     quiet = {"progress": False, "log": lambda m: None}
     Trainer(cfg, data, tmp_path / "first", **quiet).run()
+    geometry = tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt"
+    (tmp_path / "first" / "checkpoints" / "stage2-epoch0001.pt").unlink()
     (tmp_path / "second" / "checkpoints").mkdir(parents=True)
-    shutil.copy(tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt",
-                tmp_path / "second" / "checkpoints")
-    other = cfg.replace(stage2_lr_other=1e-4, solver="robust", stage2_through_solver=True)
+    _link(geometry, tmp_path / "second" / "checkpoints")
+    other = cfg.replace(stage2_lr_other=1e-4, solver="robust", stage2_through_solver=True,
+                        keep_checkpoints=1)
     result = Trainer(other, data, tmp_path / "second", **quiet).run(resume=True)
     ckpt = load_checkpoint(result.model_path)
     assert ckpt.extra["solver"]["name"] == "robust"
@@ -489,8 +516,7 @@ def test_resume_from_a_complete_geometry_stage_may_change_the_pose_stage(scene, 
     assert [r["stage"] for r in rows] == ["2"]   # only the pose stage ran again
     # A stage-1 setting still may not change.
     (tmp_path / "third" / "checkpoints").mkdir(parents=True)
-    shutil.copy(tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt",
-                tmp_path / "third" / "checkpoints")
+    _link(geometry, tmp_path / "third" / "checkpoints")
     with pytest.raises(Exception, match="stage1_lr"):
         Trainer(other.replace(stage1_lr=1e-3), data, tmp_path / "third", **quiet).run(
             resume=True)
@@ -503,30 +529,32 @@ def test_resume_of_an_old_run_with_a_flat_config_and_checkpoint_still_works(scen
     cfg = _old_run_config()
     quiet = {"progress": False, "log": lambda m: None}
     Trainer(cfg, _data(scene, cfg), tmp_path / "first", **quiet).run()
-    first = tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt"
+    # A changed input size refuses to resume, naming the field, against a nested checkpoint
+    # (and below against an old flat one).
+    taller = cfg.replace(input_height=56)
+    refused = pytest.raises(TrainingError, match=r"different settings: input_height=48 "
+                                                 r"\(now 56\); resume with the original")
+    with refused:
+        Trainer(taller, _data(scene, taller), tmp_path / "first", **quiet).run(resume=True)
     # OUT_DIR as an earlier version left it: a flat config.yaml, a flat config in the
     # checkpoint's training state.
     old_dir = tmp_path / "old"
     (old_dir / "checkpoints").mkdir(parents=True)
     (old_dir / "config.yaml").write_text(OLD_FLAT_CONFIG_YAML)
-    old = shutil.copy(first, old_dir / "checkpoints")
+    old = shutil.move(tmp_path / "first" / "checkpoints" / "stage1-epoch0001.pt",
+                      old_dir / "checkpoints")
+    shutil.rmtree(tmp_path / "first")   # each epoch checkpoint is ~270 MB
     state = load_checkpoint(old).extra["training"]
     update_extra(old, {"training": {**state, "config": yaml.safe_load(OLD_FLAT_CONFIG_YAML)}})
     assert load_checkpoint(old).extra["training"]["config"]["input_width"] == 64
-    spare = shutil.copytree(old_dir, tmp_path / "spare")
+    spare = shutil.copytree(old_dir, tmp_path / "spare", copy_function=_link_or_copy)
     assert main(["train", str(scene), str(old_dir), "--resume", "--no-progress"]) == 0
     rows = list(__import__("csv").DictReader(open(old_dir / "epochs.csv")))
     assert [r["stage"] for r in rows] == ["2"]   # continued: only the pose stage ran
     assert load_checkpoint(old_dir / "model.pt").model_config.input_size == (64, 48)
     assert yaml.safe_load((old_dir / "config.yaml").read_text())["model"]["input_width"] == 64
-    # A changed input size still refuses to resume, naming the field, against the old flat
-    # checkpoint and against a nested one.
-    taller = cfg.replace(input_height=56)
-    data = _data(scene, taller)
-    for out in (spare, tmp_path / "first"):
-        with pytest.raises(TrainingError, match=r"different settings: input_height=48 "
-                                                r"\(now 56\); resume with the original"):
-            Trainer(taller, data, out, **quiet).run(resume=True)
+    with refused:
+        Trainer(taller, _data(scene, taller), spare, **quiet).run(resume=True)
 
 
 def test_validation_blocks_are_frames_10_and_11_of_every_twenty():
