@@ -108,7 +108,8 @@ class SceneInfo:
     gaps: dict[str, tuple[float, float]]   # set -> (median metres, median degrees)
 
 
-def _scene(out: Path, seed: int, spec: dict[str, Any], progress: bool) -> SceneInfo:
+def render_scene(out: Path, seed: int, spec: dict[str, Any], progress: bool) -> SceneInfo:
+    """Render (or reuse, when ``out/scene`` holds the same spec) the benchmark's room."""
     import numpy as np
 
     from structpose_ros.datasets.synthetic import (
@@ -180,18 +181,24 @@ class _Trained:
 SETS = {"test": ("test", "keep"), "val-near": ("train", "only"), "val-far": ("validation", "keep")}
 
 
+def budget_config(config: TrainConfig, budget_s: float) -> TrainConfig:
+    """``config`` trained for ``budget_s`` seconds of wall clock.
+
+    The budget, not the profile's epoch counts, ends each stage (:data:`GEOMETRY_SHARE` of
+    it the geometry stage) and drives its cosine schedule.
+    """
+    return config.replace(stage1_epochs=BUDGET_EPOCHS, stage2_epochs=BUDGET_EPOCHS,
+                          stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
+                          stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
+
+
 def bench_config(args: AccuracyOptions, budget_s: float) -> TrainConfig:
-    """The cpu profile, ``--train-config``'s fields, then the budget rules."""
+    """The cpu profile, ``--train-config``'s fields, then the budget (as long as PoseNet)."""
     from structpose_ros.training.config import build_config
 
-    config = build_config("cpu", args.train_config)
-    # The budget, not the profile's epoch counts, ends each stage (and drives its cosine
-    # schedule), so structpose trains exactly as long as PoseNet does.
-    return config.replace(
-        seed=args.seed, backbone_weights=args.backbone_weights, save_geometry_model=True,
-        stage1_epochs=BUDGET_EPOCHS, stage2_epochs=BUDGET_EPOCHS,
-        stage1_time_budget_s=GEOMETRY_SHARE * budget_s,
-        stage2_time_budget_s=(1 - GEOMETRY_SHARE) * budget_s)
+    config = build_config("cpu", args.train_config).replace(
+        seed=args.seed, backbone_weights=args.backbone_weights, save_geometry_model=True)
+    return budget_config(config, budget_s)
 
 
 def _train(args: AccuracyOptions, scene: Path, budget_s: float, device: Any) -> _Trained:
@@ -405,7 +412,7 @@ def run(args: AccuracyOptions) -> int:
     print(f"structpose bench accuracy{' --quick' if args.quick else ''}: {out}, "
           f"{budget_s / 60:.1f} min training per method, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    info = _scene(out, args.seed, spec, args.progress)
+    info = render_scene(out, args.seed, spec, args.progress)
     gap_lines = [f"  {name:<9} {info.frames[name]:4d} frames, {g[0]:.3f} m / {g[1]:.1f} deg"
                  for name, g in info.gaps.items()]
     print(f"scene {info.root}: {info.frames['train']} training frames; median distance to the "

@@ -2,6 +2,8 @@
 
 * :func:`cumulative_error_plot`: the paper's cumulative histograms of position error
   (truncated at 1 m) and rotation error (truncated at 25 degrees), one curve per method.
+* :func:`learning_curve_plot`: median position and rotation error against training minutes
+  (``bench mapping``), one line per evaluation set.
 * :func:`reliability_diagram`: the calibrated confidence's predicted probability against the
   observed frequency of poses within its tolerance, per bin, with the frame count per bin.
 * :func:`example_grid`: example frames like the paper's qualitative figures - image,
@@ -141,3 +143,37 @@ def example_grid(examples: list[ExampleFrame], path: str | Path,
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def learning_curve_plot(minutes: list[float], sets: dict[str, list[tuple[float, float]]],
+                        path: str | Path, reference: dict[str, tuple[float, float]] | None = None,
+                        title: str = "") -> Path:
+    """Median errors against training minutes.
+
+    ``sets``: set name -> (median position m, median rotation deg) per run, in the order of
+    ``minutes``; ``reference``: set name -> the reference run's medians, drawn dashed.
+    """
+    path = Path(path)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for k, (name, medians) in enumerate(sets.items()):
+        colour = f"C{k}"
+        for ax, i in ((axes[0], 0), (axes[1], 1)):
+            ax.plot(minutes, [m[i] for m in medians], "o-", color=colour, label=name)
+            if reference and name in reference:
+                ax.axhline(reference[name][i], color=colour, linestyle="--",
+                           label=f"{name}, reference")
+    axes[0].set_ylabel("median position error (m)")
+    axes[1].set_ylabel("median rotation error (degrees)")
+    for ax in axes:
+        ax.set_xlabel("training minutes")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+

@@ -49,6 +49,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                  "pose / depth accuracy and failure awareness of a checkpoint"),
     "bench accuracy": ("structpose_ros.tools.bench_accuracy",
                        "structpose vs PoseNet, PnP-RANSAC, ablations on a synthetic scene"),
+    "bench mapping": ("structpose_ros.tools.bench_mapping",
+                      "how long to map: error against training minutes, with the curve"),
     "bench offpath": ("structpose_ros.tools.bench_offpath",
                       "a model off its mapped path: accuracy, confidence, covariance"),
     "bench gpu": ("structpose_ros.tools.bench_gpu",

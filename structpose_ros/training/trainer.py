@@ -6,14 +6,15 @@ weighted Kabsch layer with two Adam parameter groups, the weighting CNN at
 train mode but every BatchNorm module in eval mode (running statistics frozen; BN affine
 parameters still learn at the small rate).
 
-Outputs in ``OUT_DIR``: ``config.yaml`` (the resolved configuration), ``checkpoints/stage{S}-
-epoch{EEEE}.pt`` after every epoch (network, optimiser state, epoch, stage, RNG states,
-config; the newest ``keep_checkpoints`` are kept), ``geometry.pt`` (the network after stage
-1: the "without pose stage" ablation), ``model.pt`` (the final network), ``epochs.csv`` and
-``steps.csv`` (losses, learning rates, times). ``--resume`` continues from the newest epoch
-checkpoint; without a time budget the result is bit-identical to an uninterrupted run on the
-same machine and device. Resuming from the checkpoint that completed stage 1 may change the
-pose stage's settings (:data:`STAGE2_FIELDS`): one geometry stage, several pose stages.
+Outputs in ``OUT_DIR``: ``config.yaml`` (the resolved configuration),
+``checkpoints/stage{S}-epoch{EEEE}.pt`` after every epoch (network, optimiser state, epoch,
+stage, RNG states, config; the newest ``keep_checkpoints`` are kept), ``geometry.pt`` (the
+network after stage 1: the "without pose stage" ablation), ``model.pt`` (the final network),
+``epochs.csv`` and ``steps.csv`` (losses, learning rates, step times and the part of each
+spent preparing its batch). ``--resume`` continues from the newest epoch checkpoint; without
+a time budget the result is bit-identical to an uninterrupted run on the same machine and
+device. Resuming from the checkpoint that completed stage 1 may change the pose stage's
+settings (:data:`STAGE2_FIELDS`): one geometry stage, several pose stages.
 
 Data-parallel (:mod:`structpose_ros.training.distributed`): each rank steps on its share of
 every global batch under DistributedDataParallel; rank 0 logs, writes and decides the
@@ -177,7 +178,7 @@ def _fmt(v: Any) -> Any:
 
 STEP_COLUMNS = ["stage", "epoch", "step", "lr", "loss", "scene_l1", "depth_l1", "depth_half_l1",
                 "rotation_l1", "translation_l1", "position_error_m", "rotation_error_deg",
-                "failed", "seconds"]
+                "failed", "seconds", "data_wait_s"]
 EPOCH_COLUMNS = ["stage", "epoch", "steps", "loss", "scene_l1", "depth_l1", "depth_half_l1",
                  "rotation_l1", "translation_l1", "position_error_m", "rotation_error_deg",
                  "failed", "lr", "seconds", "stage_elapsed_s"]
@@ -494,6 +495,7 @@ class Trainer:
             lr = 0.0
             t_last = t_epoch
             for k, batch in enumerate(loader):
+                data_wait = time.perf_counter() - t_last   # preparing this batch (augmenting)
                 progress = (epoch + k / steps_per_epoch) / max(epochs, 1)
                 if budget:
                     progress = max(progress, elapsed[stage] / budget)
@@ -515,7 +517,7 @@ class Trainer:
                     sums[key] = sums.get(key, 0.0) + v
                 steps_log.write({"stage": stage, "epoch": epoch + 1,
                                  "step": epoch * steps_per_epoch + k + 1, "lr": lr,
-                                 "seconds": dt, **row})
+                                 "seconds": dt, "data_wait_s": data_wait, **row})
                 bar.update()
                 bar.set_postfix(epoch=epoch + 1, loss=f"{row['loss']:.4f}")
                 if over:

@@ -1,0 +1,255 @@
+"""``structpose bench mapping``: how long must a site be mapped? A learning curve.
+
+Trains the cpu profile (``--train-config`` applied over it) on one scene once per budget of
+a list (minutes of training on this machine; 3/4 geometry stage, 1/4 pose stage, the
+budget, not the profile's epoch counts, ends each stage and drives its cosine schedule, as
+in ``bench accuracy``), evaluates every model on the near-path validation blocks and on a
+far set, and prints and plots (``learning_curve.png``) the median errors against the
+training minutes, with steps/s, frames/s and the share of step time spent waiting for data.
+
+Scene: a 7-Scenes-layout folder (``SCENE``, far set ``--far-split``), or without one the
+synthetic benchmark room rendered with 800 mapping frames (four sequences of 200, their
+near-path validation blocks held out; far set: its validation sequence, never the test one).
+The training frames are prepared once and shared by every budget.
+
+The claim (PASS/FAIL): the smallest budget of at most :data:`CLAIM_MIN` minutes whose
+near-path and far median position errors are each within 5 % of the reference run's. The
+reference is the largest budget of the list, or with ``--train-config`` the unmodified cpu
+profile at ``--reference-min`` (default the largest budget), trained in the same command:
+the baseline a lever is measured against.
+
+Full run (budgets 5, 10, 20, 50): about 90 minutes on 2 CPU cores; ``--quick``: a tiny
+scene and budgets of a few seconds, a smoke run of the harness whose numbers mean nothing.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from structpose_ros.bench.accuracy import QUICK, budget_config, render_scene
+
+if TYPE_CHECKING:
+    from structpose_ros.training.config import TrainConfig
+    from structpose_ros.training.dataset import TrainingData
+
+#: The synthetic scene of the full run: 800 mapping frames (the issue's 40 + 10 min case).
+MAPPING: dict[str, Any] = {"train_frames": 200, "train_sequences": 4, "test_frames": 100,
+                           "test_sequences": 1, "validation_sequences": 1,
+                           "image_size": (640, 480)}
+QUICK_BUDGETS_MIN = (0.1, 0.2)
+#: The claim's largest budget (minutes) and tolerance against the reference's medians.
+CLAIM_MIN = 20.0
+CLAIM_TOLERANCE = 0.05
+
+
+@dataclass(frozen=True)
+class MappingOptions:
+    """How to run the benchmark (``structpose bench mapping`` flags)."""
+
+    scene: Path | None = None
+    budgets_min: tuple[float, ...] = (5.0, 10.0, 20.0, 50.0)
+    #: With ``train_config``: the unmodified cpu profile's budget (None: the largest one).
+    reference_min: float | None = None
+    out: Path = Path("runs/bench-mapping")
+    far_split: str = "test"     # of a SCENE folder; the synthetic room uses its validation
+    train_config: Path | None = None
+    seed: int = 0
+    device: str = "cpu"
+    quick: bool = False
+    progress: bool = True
+
+
+@dataclass
+class BudgetRun:
+    """One trained model of the curve and what it measured."""
+
+    label: str
+    budget_min: float
+    train_s: float
+    epochs: dict[int, int]
+    steps: int
+    steps_per_s: float
+    frames_per_s: float
+    data_wait_share: float
+    near: dict[str, Any]
+    far: dict[str, Any]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_budgets(text: str) -> tuple[float, ...]:
+    """``"5,10,20,50"`` -> (5.0, 10.0, 20.0, 50.0): positive minutes, increasing."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--budgets: expected minutes separated by commas, got {text!r}"
+                         ) from None
+    if not values or any(not math.isfinite(v) or v <= 0 for v in values) or \
+            list(values) != sorted(set(values)):
+        raise ValueError(f"--budgets: expected increasing positive minutes, got {text!r}")
+    return values
+
+
+def step_statistics(steps_csv: Path, batch_size: int) -> dict[str, float]:
+    """Steps, steps/s, frames/s and the data-wait share of a run's ``steps.csv``."""
+    with open(steps_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    seconds = sum(float(r["seconds"]) for r in rows)
+    wait = sum(float(r.get("data_wait_s") or 0.0) for r in rows)
+    n = len(rows)
+    return {"steps": n, "steps_per_s": n / seconds if seconds else 0.0,
+            "frames_per_s": n * batch_size / seconds if seconds else 0.0,
+            "data_wait_share": wait / seconds if seconds else 0.0}
+
+
+def claim(runs: list[BudgetRun], reference: BudgetRun) -> tuple[bool, str]:
+    """The 20-minute claim: (PASS?, the sentence that says which budget and how close)."""
+    ref_near = reference.near["median_position_m"]
+    ref_far = reference.far["median_position_m"]
+    if reference.budget_min <= CLAIM_MIN:
+        return False, (f"not judged: the reference ({reference.label}) must train longer than "
+                       f"{CLAIM_MIN:.0f} min")
+    for run in runs:
+        if run.budget_min > CLAIM_MIN:
+            break
+        near, far = run.near["median_position_m"], run.far["median_position_m"]
+        if near <= (1 + CLAIM_TOLERANCE) * ref_near and far <= (1 + CLAIM_TOLERANCE) * ref_far:
+            return True, (f"{run.label} reaches the reference ({reference.label}) within "
+                          f"{CLAIM_TOLERANCE:.0%}: near {near:.3f} m (ref {ref_near:.3f}), "
+                          f"far {far:.3f} m (ref {ref_far:.3f}) in <= {CLAIM_MIN:.0f} min")
+    best = [r for r in runs if r.budget_min <= CLAIM_MIN]
+    if not best:
+        return False, f"no budget of at most {CLAIM_MIN:.0f} min was run"
+    last = best[-1]
+    return False, (f"no budget <= {CLAIM_MIN:.0f} min reaches the reference "
+                   f"({reference.label}: near {ref_near:.3f} m, far {ref_far:.3f} m) within "
+                   f"{CLAIM_TOLERANCE:.0%}; at {last.budget_min:g} min near "
+                   f"{last.near['median_position_m'] / ref_near - 1:+.1%}, far "
+                   f"{last.far['median_position_m'] / ref_far - 1:+.1%}")
+
+
+def _table(runs: list[BudgetRun]) -> str:
+    head = (f"{'run':<26} {'train min':>9} {'epochs':>7} {'steps/s':>7} {'frames/s':>8} "
+            f"{'data wait':>9} {'near m':>7} {'near deg':>8} {'near 5/5':>8} {'far m':>7} "
+            f"{'far deg':>7} {'far 5/5':>7}")
+    lines = [head, "-" * len(head)]
+    for r in runs:
+        lines.append(
+            f"{r.label:<26} {r.train_s / 60:>9.1f} {r.epochs.get(1, 0):>3}+{r.epochs.get(2, 0):<3} "
+            f"{r.steps_per_s:>7.2f} {r.frames_per_s:>8.1f} {r.data_wait_share:>8.1%} "
+            f"{r.near['median_position_m']:>7.3f} {r.near['median_rotation_deg']:>8.2f} "
+            f"{r.near['within_5cm_5deg']:>8.1%} {r.far['median_position_m']:>7.3f} "
+            f"{r.far['median_rotation_deg']:>7.2f} {r.far['within_5cm_5deg']:>7.1%}")
+    return "\n".join(lines)
+
+
+def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, scene: Path,
+                        far: tuple[str, str], budget_min: float, opts: MappingOptions,
+                        device: Any) -> BudgetRun:
+    from structpose_ros.evaluation.estimators import StructposeEstimator
+    from structpose_ros.evaluation.evaluate import evaluate
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+    from structpose_ros.training.trainer import Trainer
+
+    run_dir = opts.out / label.replace(" ", "-")
+    shutil.rmtree(run_dir, ignore_errors=True)
+    t0 = time.perf_counter()
+    result = Trainer(config, data, run_dir, device, progress=opts.progress,
+                     provenance={"source": str(scene), "bench": "mapping"}).run()
+    train_s = time.perf_counter() - t0
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)   # ~270 MB each, not needed
+    stats = step_statistics(run_dir / "steps.csv", config.batch_size)
+    estimator = StructposeEstimator(result.model_path, str(device), name=label)
+    sets = {}
+    for name, (split, holdout) in (("near", ("train", "only")), ("far", far)):
+        sets[name] = evaluate(estimator, FrameSource(scene, SourceConfig(split=split,
+                                                                         holdout=holdout)),
+                              progress=opts.progress).summary
+    return BudgetRun(label, budget_min, train_s, dict(result.epochs), int(stats["steps"]),
+                     stats["steps_per_s"], stats["frames_per_s"], stats["data_wait_share"],
+                     sets["near"], sets["far"])
+
+
+def run(opts: MappingOptions) -> int:
+    """Run the benchmark, print its table and claim, write the curve."""
+    import torch
+
+    from structpose_ros.evaluation.evaluate import jsonable
+    from structpose_ros.evaluation.plots import learning_curve_plot
+    from structpose_ros.model.relocalizer import select_device
+    from structpose_ros.training.config import build_config
+    from structpose_ros.training.dataset import TrainingData
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    t_start = time.perf_counter()
+    budgets = QUICK_BUDGETS_MIN if opts.quick else opts.budgets_min
+    out = opts.out
+    out.mkdir(parents=True, exist_ok=True)
+    device = select_device(opts.device, log=print)
+    print(f"structpose bench mapping{' --quick' if opts.quick else ''}: {out}, budgets "
+          f"{', '.join(f'{b:g}' for b in budgets)} min, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads")
+    if opts.scene is None:
+        info = render_scene(out, opts.seed, QUICK if opts.quick else MAPPING, opts.progress)
+        scene, far = info.root, ("validation", "keep")
+        gap_m, gap_deg = info.gaps["val-far"]
+        scene_line = (f"synthetic room (seed {opts.seed}), {info.frames['train']} training "
+                      f"frames; far set: its validation sequence, a median {gap_m:.3f} m / "
+                      f"{gap_deg:.1f} deg from the nearest training frame")
+    else:
+        scene, far = opts.scene, (opts.far_split, "keep")
+        scene_line = f"scene {scene}; far set: its {opts.far_split} split"
+    print(scene_line)
+    base = build_config("cpu", opts.train_config).replace(seed=opts.seed, keep_checkpoints=1)
+    t0 = time.perf_counter()
+    data = TrainingData(FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
+                        base.input_size, progress=opts.progress,
+                        keep_depth=base.needs_full_depth)
+    prepare_s = time.perf_counter() - t0
+    print(f"{len(data)} training frames prepared in {prepare_s:.1f} s (once, for every budget)")
+    runs = [_train_and_evaluate(f"{b:g} min", budget_config(base, 60.0 * b), data, scene, far,
+                                b, opts, device) for b in budgets]
+    reference = runs[-1]
+    if opts.train_config is not None:
+        ref_min = opts.reference_min or budgets[-1]
+        ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
+        ref_data = data if (ref.input_size, ref.needs_full_depth) == (
+            base.input_size, base.needs_full_depth) else TrainingData(
+            FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
+            ref.input_size, progress=opts.progress, keep_depth=ref.needs_full_depth)
+        reference = _train_and_evaluate(f"reference cpu {ref_min:g} min",
+                                        budget_config(ref, 60.0 * ref_min), ref_data, scene,
+                                        far, ref_min, opts, device)
+    ok, sentence = claim(runs, reference)
+    separate = reference is not runs[-1]
+    profile = "cpu profile" + (f" + {opts.train_config}" if opts.train_config else "")
+    plot = learning_curve_plot(
+        [r.train_s / 60 for r in runs],
+        {"near-path": [(r.near["median_position_m"], r.near["median_rotation_deg"])
+                       for r in runs],
+         "far": [(r.far["median_position_m"], r.far["median_rotation_deg"]) for r in runs]},
+        out / "learning_curve.png",
+        reference={"near-path": (reference.near["median_position_m"],
+                                 reference.near["median_rotation_deg"]),
+                   "far": (reference.far["median_position_m"],
+                           reference.far["median_rotation_deg"])} if separate else None,
+        title=f"bench mapping ({profile})")
+    rows = [*runs, reference] if separate else runs
+    text = "\n".join([
+        scene_line, f"training: {profile}, device {device}; {len(data)} frames, batch "
+        f"{base.batch_size}", "", _table(rows), "", f"[{'PASS' if ok else 'FAIL'}] {sentence}",
+        f"curve: {plot}", f"total {(time.perf_counter() - t_start) / 60:.1f} min"])
+    (out / "table.txt").write_text(text + "\n")
+    (out / "results.json").write_text(json.dumps(jsonable(
+        {"scene": str(scene), "budgets_min": list(budgets), "prepare_s": prepare_s,
+         "claim": {"pass": ok, "text": sentence},
+         "runs": [r.__dict__ for r in rows]}), indent=2) + "\n")
+    print()
+    print(text)
+    return 0

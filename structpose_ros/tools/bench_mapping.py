@@ -1,0 +1,53 @@
+"""``structpose bench mapping [SCENE]``: error against training minutes (a learning curve).
+
+The benchmark itself is :mod:`structpose_ros.bench.mapping`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``structpose bench mapping``."""
+    parser.add_argument("scene", type=Path, nargs="?", default=None, metavar="SCENE",
+                        help="7-Scenes-layout scene folder (default: the synthetic room with "
+                             "800 mapping frames, rendered into --out)")
+    parser.add_argument("--budgets", default="5,10,20,50", metavar="MINUTES",
+                        help="training budgets in minutes, increasing (default %(default)s)")
+    parser.add_argument("--train-config", type=Path, default=None, metavar="YAML",
+                        help="TrainConfig fields applied over the cpu profile (a lever); the "
+                             "unmodified profile then trains once as the reference")
+    parser.add_argument("--reference-min", type=float, default=None, metavar="MINUTES",
+                        help="the reference run's budget with --train-config (default: the "
+                             "largest budget)")
+    parser.add_argument("--far-split", default="test", choices=("test", "validation"),
+                        help="SCENE's split of far views (default %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench-mapping"),
+                        help="working folder (scene, runs, curve; default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="scene and training seed")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke run: tiny scene, budgets of seconds (numbers mean nothing)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark."""
+    import sys
+
+    from structpose_ros.bench import mapping
+
+    try:
+        budgets = mapping.parse_budgets(args.budgets)
+    except ValueError as err:
+        print(f"structpose bench mapping: {err}", file=sys.stderr)
+        return 2
+    if args.reference_min is not None and args.reference_min <= 0:
+        print(f"structpose bench mapping: --reference-min must be positive, got "
+              f"{args.reference_min}", file=sys.stderr)
+        return 2
+    return mapping.run(mapping.MappingOptions(
+        args.scene, budgets, args.reference_min, args.out, args.far_split, args.train_config,
+        args.seed, args.device, args.quick, not args.no_progress))

@@ -1,0 +1,72 @@
+"""``structpose bench mapping``: budgets, step statistics, the 20-minute claim, a quick run."""
+
+import csv
+import json
+
+import pytest
+
+from structpose_ros.bench.mapping import BudgetRun, claim, parse_budgets, step_statistics
+
+
+def _run(minutes, near_m, far_m):
+    summary = {"median_rotation_deg": 1.0, "within_5cm_5deg": 0.5}
+    return BudgetRun(f"{minutes:g} min", minutes, 60.0 * minutes, {1: 1, 2: 1}, 10, 1.0, 8.0,
+                     0.01, {**summary, "median_position_m": near_m},
+                     {**summary, "median_position_m": far_m})
+
+
+def test_budgets_are_increasing_positive_minutes():
+    assert parse_budgets("5,10,20,50") == (5.0, 10.0, 20.0, 50.0)
+    for bad in ("", "5,,10", "10,5", "0,5", "-1", "5,5", "nan", "five"):
+        with pytest.raises(ValueError, match="--budgets"):
+            parse_budgets(bad)
+
+
+def test_claim_names_the_smallest_budget_within_five_percent_of_the_reference():
+    runs = [_run(5, 0.20, 0.40), _run(10, 0.104, 0.21), _run(20, 0.10, 0.20),
+            _run(50, 0.10, 0.20)]
+    ok, text = claim(runs, runs[-1])
+    assert ok and text.startswith("10 min reaches the reference (50 min)")
+    # Within 5 % near the path but not far: not enough.
+    runs[1] = _run(10, 0.10, 0.22)
+    runs[2] = _run(20, 0.12, 0.20)
+    ok, text = claim(runs, runs[-1])
+    assert not ok and "at 20 min near +20.0%, far +0.0%" in text
+    # A reference no longer than the claim's 20 minutes cannot be judged against.
+    ok, text = claim(runs[:3], runs[2])
+    assert not ok and text.startswith("not judged")
+
+
+def test_step_statistics_count_steps_frames_and_the_data_wait(tmp_path):
+    path = tmp_path / "steps.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["stage", "seconds", "data_wait_s"])
+        w.writerows([[1, 0.5, 0.1], [1, 0.5, 0.0], [2, 1.0, 0.1]])
+    stats = step_statistics(path, batch_size=8)
+    assert stats == pytest.approx({"steps": 3, "steps_per_s": 1.5, "frames_per_s": 12.0,
+                                   "data_wait_share": 0.1})
+
+
+@pytest.mark.e2e
+def test_quick_run_trains_each_budget_and_a_reference_and_draws_the_curve(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    lever = tmp_path / "lever.yaml"
+    lever.write_text("stage2_lr_weights: 0.002\n")
+    out = tmp_path / "bench"
+    assert main(["bench", "mapping", "--quick", "--no-progress", "--out", str(out),
+                 "--train-config", str(lever), "--reference-min", "0.15"]) == 0
+    text = capsys.readouterr().out
+    assert "reference cpu 0.15 min" in text
+    assert "[FAIL] not judged: the reference (reference cpu 0.15 min) must train longer" in text
+    results = json.loads((out / "results.json").read_text())
+    assert [r["label"] for r in results["runs"]] == ["0.1 min", "0.2 min",
+                                                     "reference cpu 0.15 min"]
+    for r in results["runs"]:
+        assert r["steps"] > 0 and r["frames_per_s"] > 0 and 0 <= r["data_wait_share"] < 1
+        assert r["near"]["frames"] > 0 and r["far"]["frames"] > 0
+    assert (out / "learning_curve.png").stat().st_size > 10_000
+    assert not (out / "0.1-min" / "checkpoints").exists()   # dropped: ~270 MB each
+    rows = list(csv.DictReader(open(out / "0.1-min" / "steps.csv")))
+    assert all(float(r["data_wait_s"]) >= 0 for r in rows)
