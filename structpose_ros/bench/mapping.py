@@ -29,7 +29,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -80,7 +80,6 @@ class BudgetRun:
     data_wait_share: float
     near: dict[str, Any]
     far: dict[str, Any]
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def parse_budgets(text: str) -> tuple[float, ...]:
@@ -180,6 +179,7 @@ def run(opts: MappingOptions) -> int:
     """Run the benchmark, print its table and claim, write the curve."""
     import torch
 
+    from structpose_ros.bench.latency import cpu_line
     from structpose_ros.evaluation.evaluate import jsonable
     from structpose_ros.evaluation.plots import learning_curve_plot
     from structpose_ros.model.relocalizer import select_device
@@ -192,9 +192,9 @@ def run(opts: MappingOptions) -> int:
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
     device = select_device(opts.device, log=print)
+    host = f"{cpu_line()}; torch {torch.__version__}, {torch.get_num_threads()} threads"
     print(f"structpose bench mapping{' --quick' if opts.quick else ''}: {out}, budgets "
-          f"{', '.join(f'{b:g}' for b in budgets)} min, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
+          f"{', '.join(f'{b:g}' for b in budgets)} min\n{host}")
     if opts.scene is None:
         info = render_scene(out, opts.seed, QUICK if opts.quick else MAPPING, opts.progress)
         scene, far = info.root, ("validation", "keep")
@@ -242,7 +242,7 @@ def run(opts: MappingOptions) -> int:
         title=f"bench mapping ({profile})")
     rows = [*runs, reference] if separate else runs
     text = "\n".join([
-        scene_line, f"training: {profile}, device {device}; {len(data)} frames, batch "
+        host, scene_line, f"training: {profile}, device {device}; {len(data)} frames, batch "
         f"{base.batch_size}", "", _table(rows), "", f"[{'PASS' if ok else 'FAIL'}] {sentence}",
         f"curve: {plot}", f"total {(time.perf_counter() - t_start) / 60:.1f} min"])
     (out / "table.txt").write_text(text + "\n")
