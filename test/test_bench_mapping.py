@@ -68,5 +68,8 @@ def test_quick_run_trains_each_budget_and_a_reference_and_draws_the_curve(tmp_pa
         assert r["near"]["frames"] > 0 and r["far"]["frames"] > 0
     assert (out / "learning_curve.png").stat().st_size > 10_000
     assert not (out / "0.1-min" / "checkpoints").exists()   # dropped: ~270 MB each
+    # Each budget's row is kept as soon as it is measured.
+    assert json.loads((out / "0.1-min" / "run.json").read_text())["near"] == \
+        results["runs"][0]["near"]
     rows = list(csv.DictReader(open(out / "0.1-min" / "steps.csv")))
     assert all(float(r["data_wait_s"]) >= 0 for r in rows)

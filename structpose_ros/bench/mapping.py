@@ -152,7 +152,7 @@ def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, sce
                         far: tuple[str, str], budget_min: float, opts: MappingOptions,
                         device: Any) -> BudgetRun:
     from structpose_ros.evaluation.estimators import StructposeEstimator
-    from structpose_ros.evaluation.evaluate import evaluate
+    from structpose_ros.evaluation.evaluate import evaluate, jsonable
     from structpose_ros.training.sources import FrameSource, SourceConfig
     from structpose_ros.training.trainer import Trainer
 
@@ -170,9 +170,12 @@ def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, sce
         sets[name] = evaluate(estimator, FrameSource(scene, SourceConfig(split=split,
                                                                          holdout=holdout)),
                               progress=opts.progress).summary
-    return BudgetRun(label, budget_min, train_s, dict(result.epochs), int(stats["steps"]),
-                     stats["steps_per_s"], stats["frames_per_s"], stats["data_wait_share"],
-                     sets["near"], sets["far"])
+    run = BudgetRun(label, budget_min, train_s, dict(result.epochs), int(stats["steps"]),
+                    stats["steps_per_s"], stats["frames_per_s"], stats["data_wait_share"],
+                    sets["near"], sets["far"])
+    print(_table([run]).splitlines()[-1], flush=True)   # each row as it comes
+    (run_dir / "run.json").write_text(json.dumps(jsonable(run.__dict__), indent=2) + "\n")
+    return run
 
 
 def run(opts: MappingOptions) -> int:
