@@ -148,6 +148,15 @@ def _table(runs: list[BudgetRun]) -> str:
     return "\n".join(lines)
 
 
+def _prepare(scene: Path, config: TrainConfig, progress: bool) -> TrainingData:
+    """The training frames of ``scene`` (near-path blocks held out) as ``config`` trains on."""
+    from structpose_ros.training.dataset import TrainingData
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    return TrainingData(FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
+                        config.input_size, progress=progress, keep_depth=config.needs_full_depth)
+
+
 def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, scene: Path,
                         far: tuple[str, str], budget_min: float, opts: MappingOptions,
                         device: Any) -> BudgetRun:
@@ -187,8 +196,6 @@ def run(opts: MappingOptions) -> int:
     from structpose_ros.evaluation.plots import learning_curve_plot
     from structpose_ros.model.relocalizer import select_device
     from structpose_ros.training.config import build_config
-    from structpose_ros.training.dataset import TrainingData
-    from structpose_ros.training.sources import FrameSource, SourceConfig
 
     t_start = time.perf_counter()
     budgets = QUICK_BUDGETS_MIN if opts.quick else opts.budgets_min
@@ -211,9 +218,7 @@ def run(opts: MappingOptions) -> int:
     print(scene_line)
     base = build_config("cpu", opts.train_config).replace(seed=opts.seed, keep_checkpoints=1)
     t0 = time.perf_counter()
-    data = TrainingData(FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
-                        base.input_size, progress=opts.progress,
-                        keep_depth=base.needs_full_depth)
+    data = _prepare(scene, base, opts.progress)
     prepare_s = time.perf_counter() - t0
     print(f"{len(data)} training frames prepared in {prepare_s:.1f} s (once, for every budget)")
     runs = [_train_and_evaluate(f"{b:g} min", budget_config(base, 60.0 * b), data, scene, far,
@@ -222,10 +227,9 @@ def run(opts: MappingOptions) -> int:
     if opts.train_config is not None:
         ref_min = opts.reference_min or budgets[-1]
         ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
-        ref_data = data if (ref.input_size, ref.needs_full_depth) == (
-            base.input_size, base.needs_full_depth) else TrainingData(
-            FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
-            ref.input_size, progress=opts.progress, keep_depth=ref.needs_full_depth)
+        same = (ref.input_size, ref.needs_full_depth) == (base.input_size,
+                                                          base.needs_full_depth)
+        ref_data = data if same else _prepare(scene, ref, opts.progress)
         reference = _train_and_evaluate(f"reference cpu {ref_min:g} min",
                                         budget_config(ref, 60.0 * ref_min), ref_data, scene,
                                         far, ref_min, opts, device)

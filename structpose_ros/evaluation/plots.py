@@ -48,13 +48,7 @@ def cumulative_error_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path
         ax.set_ylabel("frames within (%)")
         ax.grid(alpha=0.3)
     axes[1].legend(loc="lower right", fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, dpi=110)
 
 
 def reliability_diagram(table: dict[str, Any], path: str | Path, title: str = "") -> Path:
@@ -76,11 +70,7 @@ def reliability_diagram(table: dict[str, Any], path: str | Path, title: str = ""
     hist.set_xlabel("predicted probability (quality)")
     hist.set_ylabel("frames")
     ax.set_title(title or table.get("event", ""), fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 @dataclass
@@ -138,11 +128,7 @@ def example_grid(examples: list[ExampleFrame], path: str | Path,
                           f"{ex.rotation_error_deg:.2f} deg", fontsize=8)
     for ax, title in zip(axes[0], cols, strict=True):
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def learning_curve_plot(minutes: list[float], sets: dict[str, list[tuple[float, float]]],
@@ -169,11 +155,15 @@ def learning_curve_plot(minutes: list[float], sets: dict[str, list[tuple[float, 
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=8)
+    return _save(fig, path, title, dpi=100)
+
+
+def _save(fig: Any, path: Path, title: str = "", dpi: int = 100) -> Path:
+    """Give ``fig`` its title, lay it out, write it to ``path`` (folders made), close it."""
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
-
