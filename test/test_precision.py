@@ -96,7 +96,7 @@ def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_pose
     from tiny_scene import write_tiny_scene
 
     from structpose_ros.model.checkpoint import load_checkpoint
-    from structpose_ros.model.quantize import CHECKPOINT_KEY
+    from structpose_ros.model.quantize import CHECKPOINT_KEY, FLOAT_MODULES
     from structpose_ros.model.relocalizer import Relocalizer
 
     scene = write_tiny_scene(tmp_path / "scene", train_frames=12, test_frames=1)
@@ -109,6 +109,7 @@ def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_pose
     assert "checked on 2 near-path validation frames" in res.stdout
     stored = load_checkpoint(ckpt).extra[CHECKPOINT_KEY]
     assert stored["frames"] == 4 and isinstance(stored["check"]["passed"], bool)
+    assert stored["format"] == 2 and stored["float_modules"][:3] == list(FLOAT_MODULES)
 
     f32 = Relocalizer(ckpt, device="cpu")
     runs = [Relocalizer(ckpt, device="cpu", precision="int8") for _ in range(2)]
@@ -130,3 +131,59 @@ def test_quantize_without_validation_frames_is_a_one_line_error(tmp_path, tiny_c
     assert res.returncode == 1
     assert res.stderr.strip().splitlines()[-1].startswith("structpose quantize: ")
     assert "no posed near-path validation frame" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_float_module_search_keeps_the_module_that_lowers_the_excess_most_until_it_passes():
+    from structpose_ros.evaluation.quantisation import choose_float_modules
+
+    cost = {"layer1": 0.5, "layer4": 0.7, "up8": 0.1}   # excess removed by keeping each float
+    tried = []
+
+    def trial(names):
+        tried.append(tuple(names))
+        return 2.0 - sum(cost.get(n, 0.0) for n in names)
+
+    keep, excess = choose_float_modules(trial, max_float=3, log=lambda _m: None)
+    assert keep == ["layer4", "layer1"] and excess == pytest.approx(0.8)
+    assert tried[0] == () and ("layer4", "layer1") in tried and len(set(tried)) == len(tried)
+    keep, excess = choose_float_modules(trial, max_float=1, log=lambda _m: None)
+    assert keep == ["layer4"] and excess == pytest.approx(1.3)
+    keep, excess = choose_float_modules(lambda names: 2.0, max_float=3, log=lambda _m: None)
+    assert keep == [] and excess == 2.0   # nothing helps: nothing kept float
+
+
+def test_calibration_frames_and_search_frames_are_disjoint_and_spread():
+    from structpose_ros.evaluation.quantisation import interleave
+
+    first, second = interleave(list(range(64)), 32, 32)
+    assert len(first) == len(second) == 32 and not set(first) & set(second)
+    assert second[:3] == [1, 3, 5]
+    first, second = interleave(list(range(10)), 7, 3)
+    assert second == [3, 6, 9] and first == [0, 1, 2, 4, 5, 7, 8]
+    first, second = interleave(list(range(10)), 4, 32)   # too few: calibration first
+    assert len(first) == 4 and len(second) == 6 and not set(first) & set(second)
+    assert interleave(list(range(5)), 32, 0) == (list(range(5)), [])
+
+
+@needs_avx2
+def test_an_old_calibration_without_its_module_list_keeps_the_heads_outputs_float(tmp_path):
+    from conftest import make_checkpoint
+
+    from structpose_ros.model.checkpoint import load_checkpoint
+    from structpose_ros.model.quantize import FLOAT_MODULES, QuantisedMaps, calibrate
+
+    net = load_checkpoint(make_checkpoint(tmp_path / "tiny.pt", 64, 48)).build_network()
+    old = calibrate(net, [torch.rand(1, 3, 48, 64)])
+    old["format"] = 1
+    del old["float_modules"]
+    assert QuantisedMaps(net, old).float_modules == FLOAT_MODULES
+    kept = calibrate(net, [torch.rand(1, 3, 48, 64)], FLOAT_MODULES + ("layer4",))
+    assert QuantisedMaps(net, kept).float_modules[-1] == "layer4"
+
+
+def test_an_unknown_float_module_is_a_one_line_error_naming_it(tmp_path, tiny_checkpoint):
+    res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "quantize",
+                          str(tiny_checkpoint), str(tmp_path), "--float-modules", "layer9"],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert res.stderr.strip().startswith("structpose quantize: float module 'layer9'")

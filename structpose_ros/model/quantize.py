@@ -4,7 +4,9 @@ The image part (ResNet-34 trunk, LinkNet decoder, the three heads' convolutions)
 on fbgemm/oneDNN kernels (x86 with AVX2; VNNI and AMX speed them up further). The heads'
 final 1x1 convolutions (:data:`FLOAT_MODULES`) take int8 features but compute in float32, so
 that scene coordinates and depth are not rounded to 256 levels; the sigmoids, the depth, the
-weighting CNN and the solvers stay float32 / float64 (:meth:`StructPoseNet.from_maps`).
+weighting CNN and the solvers stay float32 / float64 (:meth:`StructPoseNet.from_maps`). A
+calibration may keep more of the image part float32 (any of :data:`MODULES`, whole):
+``structpose quantize`` chooses them where the heads alone move poses too far.
 
 Quantisation needs each activation's range, observed on real frames: :func:`calibrate`
 runs :data:`CALIBRATION_FRAMES` frames through the observed network and returns the
@@ -27,11 +29,16 @@ from structpose_ros.model.network import StructPoseNet, UpBlock
 
 #: Where the checkpoint's ``extra`` holds the calibration.
 CHECKPOINT_KEY = "int8_calibration"
-CALIBRATION_FORMAT = 1
+#: 2 stores the modules kept float32 (``float_modules``); 1 (before it) kept FLOAT_MODULES.
+CALIBRATION_FORMAT = 2
+FORMATS = (1, 2)
 #: Frames whose activations set the quantisation ranges.
 CALIBRATION_FRAMES = 32
 #: Modules that take int8 input but compute in float32: the heads' output convolutions.
 FLOAT_MODULES = ("scene_head.4", "depth_head8.4", "depth_head16.4")
+#: The image part's modules, input to output, that a calibration may keep float32 whole.
+MODULES = ("stem", "layer1", "layer2", "layer3", "layer4", "up16", "up8", "scene_head",
+           "depth_head8", "depth_head16")
 ENGINE = "x86"
 
 
@@ -78,14 +85,27 @@ class _ImageMaps(nn.Module):
         return self.scene_head(l2), self.depth_head8(d8), self.depth_head16(d16)
 
 
-def _prepare(net: StructPoseNet) -> torch.fx.GraphModule:
-    """The image part with observers in place (FX graph mode, the x86 qconfig)."""
+def float_modules(names: Iterable[str]) -> tuple[str, ...]:
+    """:data:`FLOAT_MODULES` and ``names`` (each one of :data:`MODULES`), in network order."""
+    names = list(names)
+    unknown = [n for n in names if n not in MODULES]
+    if unknown:
+        raise QuantisationError(f"float module {unknown[0]!r} is none of {', '.join(MODULES)}")
+    return FLOAT_MODULES + tuple(n for n in MODULES if n in names)
+
+
+def _prepare(net: StructPoseNet, keep_float: tuple[str, ...] = FLOAT_MODULES
+             ) -> torch.fx.GraphModule:
+    """The image part with observers in place (FX graph mode, the x86 qconfig).
+
+    The ``keep_float`` modules stay float32.
+    """
     from torch.ao.quantization import get_default_qconfig_mapping
     from torch.ao.quantization.quantize_fx import prepare_fx
 
     torch.backends.quantized.engine = ENGINE
     mapping = get_default_qconfig_mapping(ENGINE)
-    for name in FLOAT_MODULES:
+    for name in keep_float:
         mapping = mapping.set_module_name(name, None)
     w, h = net.config.input_size
     with warnings.catch_warnings():   # FX's deprecation notice, once per process
@@ -94,13 +114,14 @@ def _prepare(net: StructPoseNet) -> torch.fx.GraphModule:
 
 
 @torch.no_grad()
-def calibrate(net: StructPoseNet, images: Iterable[torch.Tensor]) -> dict[str, Any]:
+def calibrate(net: StructPoseNet, images: Iterable[torch.Tensor],
+              keep_float: tuple[str, ...] = FLOAT_MODULES) -> dict[str, Any]:
     """The calibration a checkpoint stores under :data:`CHECKPOINT_KEY`.
 
     Observes the activation ranges of ``images``: (1, 3, H, W) RGB in [0, 1] at the
-    network's input size.
+    network's input size; ``keep_float`` (see :func:`float_modules`) stay float32.
     """
-    prepared = _prepare(net.cpu())
+    prepared = _prepare(net.cpu(), keep_float)
     prepared.eval()
     frames = 0
     for image in images:
@@ -111,7 +132,8 @@ def calibrate(net: StructPoseNet, images: Iterable[torch.Tensor]) -> dict[str, A
     observers = {k: v.clone() for k, v in prepared.state_dict().items()
                  if "activation_post_process" in k}
     return {"format": CALIBRATION_FORMAT, "engine": ENGINE, "frames": frames,
-            "input_size": list(net.config.input_size), "observers": observers}
+            "input_size": list(net.config.input_size), "float_modules": list(keep_float),
+            "observers": observers}
 
 
 def passed_check(calibration: Any) -> bool:
@@ -125,7 +147,7 @@ class QuantisedMaps:
     def __init__(self, net: StructPoseNet, calibration: Any, source: str = "checkpoint") -> None:
         from torch.ao.quantization.quantize_fx import convert_fx
 
-        if not isinstance(calibration, dict) or calibration.get("format") != CALIBRATION_FORMAT:
+        if not isinstance(calibration, dict) or calibration.get("format") not in FORMATS:
             raise QuantisationError(
                 f"{source}: holds no int8 calibration (extra[{CHECKPOINT_KEY!r}]); run "
                 "'structpose quantize CHECKPOINT SCENE_OR_BAG' once")
@@ -133,7 +155,11 @@ class QuantisedMaps:
             raise QuantisationError(
                 f"{source}: int8 calibration is for input {calibration.get('input_size')}, the "
                 f"network's is {list(net.config.input_size)}")
-        prepared = _prepare(net)
+        keep_float = tuple(calibration.get("float_modules", FLOAT_MODULES))
+        if not set(keep_float) <= set(FLOAT_MODULES + MODULES):
+            raise QuantisationError(f"{source}: int8 calibration keeps unknown modules float32: "
+                                    f"{sorted(set(keep_float) - set(FLOAT_MODULES + MODULES))}")
+        prepared = _prepare(net, keep_float)
         missing, unexpected = prepared.load_state_dict(calibration["observers"], strict=False)
         missing = [k for k in missing if "activation_post_process" in k]
         if missing or unexpected:
@@ -144,6 +170,7 @@ class QuantisedMaps:
             warnings.simplefilter("ignore")
             self.graph = convert_fx(prepared)
         self.net = net
+        self.float_modules = keep_float
 
     @torch.no_grad()
     def __call__(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -152,5 +179,5 @@ class QuantisedMaps:
         return scene, torch.sigmoid(logit8), torch.sigmoid(logit16)
 
 
-__all__ = ["CALIBRATION_FRAMES", "CHECKPOINT_KEY", "FLOAT_MODULES", "QuantisationError",
-           "QuantisedMaps", "calibrate", "passed_check"]
+__all__ = ["CALIBRATION_FRAMES", "CHECKPOINT_KEY", "FLOAT_MODULES", "MODULES",
+           "QuantisationError", "QuantisedMaps", "calibrate", "float_modules", "passed_check"]

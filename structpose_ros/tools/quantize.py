@@ -3,28 +3,34 @@
 Observes the activation ranges on ``--frames`` training frames of the source (spread evenly
 over it, near-path validation blocks left out), then runs float32 and int8 side by side on
 up to ``--check-frames`` near-path validation frames (the training sequences' held-out
-blocks: never test frames) and prints their agreement. ``--write`` stores the calibration
-and the check in the checkpoint's ``extra["int8_calibration"]`` (rewritten atomically), which
-``precision: int8`` needs and ``precision: auto`` takes on an AVX2 CPU without bf16 units
-only when the check passed (:data:`structpose_ros.model.precision.INT8_TOLERANCE`).
+blocks: never test frames) and prints their agreement and both predict times. ``--write``
+stores the calibration and the check in the checkpoint's ``extra["int8_calibration"]``
+(rewritten atomically), which ``precision: int8`` needs and ``precision: auto`` takes on an
+AVX2 CPU without bf16 units only when the check passed
+(:data:`structpose_ros.model.precision.INT8_TOLERANCE`).
+
+Which modules stay float32 (``--float-modules``): ``auto`` (default) starts from the heads'
+output convolutions and, while int8 moves poses beyond the tolerance on ``--search-frames``
+other training frames, keeps float32 the one module of
+:data:`structpose_ros.model.quantize.MODULES` that brings the worst figure closest to it
+(at most ``--max-float`` modules; :mod:`structpose_ros.evaluation.quantisation`). The
+choice is made on training frames, so the check on the validation frames judges it on
+frames it never saw.
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import sys
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``structpose quantize``."""
-    from structpose_ros.model.quantize import CALIBRATION_FRAMES
+    from structpose_ros.evaluation.quantisation import MAX_FLOAT
+    from structpose_ros.model.quantize import CALIBRATION_FRAMES, MODULES
 
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("source", type=Path, metavar="SCENE_OR_BAG",
@@ -33,78 +39,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training frames to calibrate on (default %(default)s)")
     parser.add_argument("--check-frames", type=int, default=100,
                         help="near-path validation frames to check on (default %(default)s)")
+    parser.add_argument("--float-modules", default="auto", metavar="auto|none|M1,M2",
+                        help="modules kept float32 besides the heads' outputs: 'auto' chooses "
+                             "them on training frames, 'none', or a list of "
+                             f"{', '.join(MODULES)} (default %(default)s)")
+    parser.add_argument("--search-frames", type=int, default=CALIBRATION_FRAMES,
+                        help="training frames (not calibrated on) that 'auto' chooses on "
+                             "(default %(default)s)")
+    parser.add_argument("--max-float", type=int, default=MAX_FLOAT,
+                        help="most modules 'auto' keeps float32 (default %(default)s)")
     parser.add_argument("--write", action="store_true",
                         help="store the calibration and its check in the checkpoint")
     add_bag_arguments(parser)
 
 
-def _frames(path: Path, args: argparse.Namespace, holdout: str, limit: int) -> list[Any]:
-    """Up to ``limit`` frames of the training split passing ``holdout``, spread evenly."""
-    from structpose_ros.training.sources import FrameSource, SourceConfig
+def _float_request(value: str) -> list[str] | None:
+    """``--float-modules``: None for auto, else the named modules (checked)."""
+    from structpose_ros.model.quantize import float_modules
 
-    config = SourceConfig(split="train", holdout=holdout, bag=bag_config_from_args(args),
-                          depth="ignore")
-    source = FrameSource(path, config, need_pose=holdout == "only")
-    if not source.random_access:
-        return list(itertools.islice(source, limit))
-    picks = np.unique(np.linspace(0, len(source) - 1, min(limit, len(source))).round())
-    return [source.get(int(i)) for i in picks] if len(source) else []
-
-
-def check(relocalizer: Any, int8: Any, frames: list[Any]) -> dict[str, Any]:
-    """Agreement of ``int8`` with ``relocalizer`` (float32) on posed ``frames``, and the verdict."""
-    from dataclasses import asdict
-
-    from structpose_ros.evaluation.metrics import pose_agreement
-    from structpose_ros.model.precision import INT8_TOLERANCE
-
-    ref = np.stack([relocalizer.predict(f.rgb, f.K).pose_cam_to_world for f in frames])
-    low = np.stack([int8.predict(f.rgb, f.K).pose_cam_to_world for f in frames])
-    agreement = pose_agreement(low, ref, np.stack([f.pose_cam_to_world for f in frames]))
-    result = asdict(agreement)
-    result["passed"] = bool(
-        agreement.frames > 0 and agreement.unposed_frames == 0
-        and agreement.max_position_m <= INT8_TOLERANCE["max_position_m"]
-        and agreement.max_rotation_deg <= INT8_TOLERANCE["max_rotation_deg"]
-        and max(abs(agreement.median_position_error_change),
-                abs(agreement.median_rotation_error_change)) <= INT8_TOLERANCE["median_change"])
-    return result
+    if value == "auto":
+        return None
+    names = [] if value == "none" else [n.strip() for n in value.split(",") if n.strip()]
+    float_modules(names)   # QuantisationError naming an unknown module
+    return names
 
 
 def run(args: argparse.Namespace) -> int:
-    """Calibrate, check, write when asked; 1 on bad input."""
+    """Calibrate (choosing the float32 modules), check, write when asked; 1 on bad input."""
+    from dataclasses import replace
+
     from structpose_ros.bag.reader import BagError
+    from structpose_ros.evaluation.quantisation import (
+        describe,
+        interleave,
+        quantise,
+        spread_frames,
+    )
     from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint, update_extra
-    from structpose_ros.model.quantize import CHECKPOINT_KEY, calibrate
+    from structpose_ros.model.quantize import CHECKPOINT_KEY
     from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.training.sources import FrameSource, SourceConfig
 
     try:
-        ckpt = load_checkpoint(args.checkpoint)
-        f32 = Relocalizer(ckpt, "cpu", channels_last=False, log=lambda _m: None)
-        train = _frames(args.source, args, "exclude", args.frames)
-        held = [f for f in _frames(args.source, args, "only", args.check_frames)
-                if f.pose_cam_to_world is not None]
-        calibration = calibrate(f32.net, (f32.prepare(f.rgb, f.K)[0] for f in train))
+        keep = _float_request(args.float_modules)
+        f32 = Relocalizer(load_checkpoint(args.checkpoint), "cpu", channels_last=False,
+                          log=lambda _m: None)
+        search_n = args.search_frames if keep is None else 0
+        config = SourceConfig(split="train", bag=bag_config_from_args(args), depth="ignore")
+        training = FrameSource(args.source, replace(config, holdout="exclude"),
+                               need_pose=search_n > 0)
+        train, search = interleave(spread_frames(training, args.frames + search_n),
+                                   args.frames, search_n)
+        held = [f for f in spread_frames(FrameSource(args.source, replace(
+            config, holdout="only"), need_pose=True), args.check_frames)
+            if f.pose_cam_to_world is not None]
         if not held:
             raise ValueError(f"{args.source}: no posed near-path validation frame to check "
                              "int8 on")
-        ckpt.extra[CHECKPOINT_KEY] = calibration
-        int8 = Relocalizer(ckpt, "cpu", precision="int8", log=lambda _m: None)
-        result = check(f32, int8, held)
+        calibration, kept = quantise(f32, train, held, search, keep, args.max_float)
     except (BagError, CheckpointError, ValueError, OSError) as err:
         print(f"structpose quantize: {err}", file=sys.stderr)
         return 1
-    print(f"calibrated on {calibration['frames']} training frames of {args.source}; checked on "
-          f"{result['frames']} near-path validation frames: int8 - float32 median "
-          f"{result['median_position_m'] * 1e3:.1f} mm / {result['median_rotation_deg']:.3f} "
-          f"deg, max {result['max_position_m'] * 1e3:.1f} mm / "
-          f"{result['max_rotation_deg']:.3f} deg; median error change "
-          f"{result['median_position_error_change']:+.1%} / "
-          f"{result['median_rotation_error_change']:+.1%}; check "
-          + ("passed (precision auto may take int8)" if result["passed"] else
-             "failed (precision auto keeps float32; int8 stays available when asked)"))
+    print(describe(calibration, kept, str(args.source)))
     if args.write:
-        calibration["check"] = result
         update_extra(args.checkpoint, {CHECKPOINT_KEY: calibration})
         print(f"wrote extra.{CHECKPOINT_KEY} into {args.checkpoint}")
     return 0

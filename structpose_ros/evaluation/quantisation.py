@@ -1,0 +1,155 @@
+"""The int8 network's calibration, its float32 modules and its agreement check.
+
+:func:`quantise` calibrates the activation ranges on training frames, chooses which modules
+stay float32 (:func:`choose_float_modules`, on other training frames) and checks int8 against
+float32 on near-path validation frames (:func:`check`, the bar of
+:data:`structpose_ros.model.precision.INT8_TOLERANCE`); ``structpose quantize`` and
+``structpose train --holdout exclude`` store the result in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import asdict
+from typing import Any, Callable
+
+import numpy as np
+
+from structpose_ros.evaluation.metrics import pose_agreement
+from structpose_ros.model.precision import INT8_TOLERANCE
+from structpose_ros.model.quantize import CHECKPOINT_KEY, MODULES, calibrate, float_modules
+from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.training.sources import FrameSource, SourceFrame
+
+#: Modules :func:`choose_float_modules` may keep float32 beyond the heads' outputs.
+MAX_FLOAT = 3
+
+
+def spread_frames(source: FrameSource, limit: int) -> list[SourceFrame]:
+    """Up to ``limit`` frames of ``source``, spread evenly (the first ones of a stream)."""
+    if not source.random_access:
+        return list(itertools.islice(source, limit))
+    if not len(source):
+        return []
+    picks = np.unique(np.linspace(0, len(source) - 1, min(limit, len(source))).round())
+    return [source.get(int(i)) for i in picks]
+
+
+def interleave(frames: list[Any], first: int, second: int) -> tuple[list[Any], list[Any]]:
+    """``frames`` split into up to ``first`` and up to ``second`` frames.
+
+    The second set is spread evenly among the first; the first gets its count before it.
+    """
+    n = len(frames)
+    second = max(0, min(second, n - first))
+    into_second = [(i + 1) * second // n > i * second // n for i in range(n)]
+    return ([f for f, s in zip(frames, into_second) if not s][:first],
+            [f for f, s in zip(frames, into_second) if s])
+
+
+def check(reference_model: Relocalizer, int8: Relocalizer, frames: list[SourceFrame],
+          reference: np.ndarray | None = None) -> dict[str, Any]:
+    """Agreement of ``int8`` with ``reference_model`` (float32) on posed ``frames``.
+
+    Returns :class:`~structpose_ros.evaluation.metrics.PoseAgreement`'s fields, ``excess``
+    (the worst figure over its tolerance; inf when a frame went unposed), ``passed``
+    (excess <= 1) and each model's median predict time in seconds (float32's NaN when
+    ``reference``, its poses of ``frames``, is given).
+    """
+    def poses(model: Relocalizer) -> tuple[np.ndarray, float]:
+        out, seconds = [], []
+        for f in frames:
+            t0 = time.perf_counter()
+            out.append(model.predict(f.rgb, f.K).pose_cam_to_world)
+            seconds.append(time.perf_counter() - t0)
+        return np.stack(out), float(np.median(seconds))
+
+    ref, ref_s = poses(reference_model) if reference is None else (reference, float("nan"))
+    low, low_s = poses(int8)
+    gt = np.stack([np.asarray(f.pose_cam_to_world) for f in frames])
+    agreement = pose_agreement(low, ref, gt)
+    excess = max(agreement.max_position_m / INT8_TOLERANCE["max_position_m"],
+                 agreement.max_rotation_deg / INT8_TOLERANCE["max_rotation_deg"],
+                 abs(agreement.median_position_error_change) / INT8_TOLERANCE["median_change"],
+                 abs(agreement.median_rotation_error_change) / INT8_TOLERANCE["median_change"])
+    if agreement.frames == 0 or agreement.unposed_frames or not np.isfinite(excess):
+        excess = float("inf")
+    return {**asdict(agreement), "excess": float(excess), "passed": bool(excess <= 1.0),
+            "float32_predict_s": ref_s, "int8_predict_s": low_s}
+
+
+def choose_float_modules(trial: Callable[[list[str]], float], max_float: int = MAX_FLOAT,
+                         log: Callable[[str], None] = print) -> tuple[list[str], float]:
+    """Greedy choice of the modules kept float32: (modules, their excess).
+
+    ``trial(modules)`` is the excess (:func:`check`) with ``modules`` kept float32 besides
+    the heads' outputs. From none, each round keeps float32 the module that lowers the excess
+    most, until it is <= 1, no module lowers it, or ``max_float`` are kept.
+    """
+    keep: list[str] = []
+    best = trial(keep)
+    log(f"  heads' outputs float32: excess {best:.2f}")
+    while best > 1.0 and len(keep) < max_float:
+        scores = {m: trial(keep + [m]) for m in MODULES if m not in keep}
+        module = min(scores, key=lambda m: scores[m])
+        log("  + " + ", ".join(f"{m} {s:.2f}" for m, s in scores.items()))
+        if scores[module] >= best:
+            break
+        keep.append(module)
+        best = scores[module]
+        log(f"  keep {module} float32: excess {best:.2f}")
+    return keep, best
+
+
+def quantise(model: Relocalizer, train: list[SourceFrame], held: list[SourceFrame],
+             search: list[SourceFrame] | None = None, keep: list[str] | None = None,
+             max_float: int = MAX_FLOAT, log: Callable[[str], None] = print
+             ) -> tuple[dict[str, Any], list[str]]:
+    """(calibration with its ``check``, modules kept float32 beside the heads' outputs).
+
+    Calibrates ``model`` (float32) on ``train``; keeps ``keep`` float32, or with ``keep``
+    None chooses them on the posed ``search`` frames; checks on the posed ``held`` frames.
+    ``model.checkpoint.extra`` holds the calibration afterwards. ValueError without frames.
+    """
+    if not held:
+        raise ValueError("no posed near-path validation frame to check int8 on")
+    images = [model.prepare(f.rgb, f.K)[0] for f in train]
+    ckpt = model.checkpoint
+
+    def int8_with(names: list[str]) -> Relocalizer:
+        ckpt.extra[CHECKPOINT_KEY] = calibrate(model.net, images, float_modules(names))
+        return Relocalizer(ckpt, "cpu", precision="int8", log=lambda _m: None)
+
+    if keep is None:
+        keep = []
+        if search:
+            log(f"choosing the float32 modules on {len(search)} training frames:")
+            ref = np.stack([model.predict(f.rgb, f.K).pose_cam_to_world for f in search])
+            keep, _ = choose_float_modules(
+                lambda names: check(model, int8_with(names), search, ref)["excess"],
+                max_float, log)
+    int8 = int8_with(keep)   # the same frames give the same ranges: deterministic
+    calibration = ckpt.extra[CHECKPOINT_KEY]
+    calibration["check"] = check(model, int8, held)
+    return calibration, keep
+
+
+def describe(calibration: dict[str, Any], kept: list[str], source: str) -> str:
+    """One line: what was calibrated on, what stays float32, the check and both speeds."""
+    r = calibration["check"]
+    return (f"calibrated on {calibration['frames']} training frames of {source} (float32 "
+            f"besides the heads' outputs: {', '.join(kept) or 'none'}); checked on "
+            f"{r['frames']} near-path validation frames: int8 - float32 median "
+            f"{r['median_position_m'] * 1e3:.1f} mm / {r['median_rotation_deg']:.3f} deg, max "
+            f"{r['max_position_m'] * 1e3:.1f} mm / {r['max_rotation_deg']:.3f} deg; median "
+            f"error change {r['median_position_error_change']:+.1%} / "
+            f"{r['median_rotation_error_change']:+.1%}; predict {r['int8_predict_s'] * 1e3:.1f}"
+            f" ms int8, {r['float32_predict_s'] * 1e3:.1f} ms float32 eager "
+            f"({r['float32_predict_s'] / r['int8_predict_s']:.2f}x); check "
+            + ("passed (precision auto may take int8)" if r["passed"] else
+               "failed (precision auto keeps float32; int8 stays available when asked)"))
+
+
+__all__ = ["MAX_FLOAT", "check", "choose_float_modules", "describe", "interleave", "quantise",
+           "spread_frames"]
