@@ -5,8 +5,13 @@
 # changed at run time (ros2 param set), and a bad value is refused by name.
 /**/relocalize:  # this node's name in any namespace
   ros__parameters:
-    # Checkpoint file written by 'structpose train' (required). (read-only)
+    # Checkpoint file written by 'structpose train' (required), or a map set file (.yaml:
+    # several checkpoints, each frame posed by the map whose quality is highest; README, 'Map
+    # sets'). (read-only)
     model_path: ''
+    # With a map set: the maps that may answer, comma-separated names (the floor the robot knows
+    # it is on); '' = all.
+    map_hint: ''
     # Where the model runs: auto (CUDA if available, else CPU) | cpu | cuda | cuda:N.
     # (read-only)
     device: auto

@@ -49,6 +49,8 @@ paper:
   jitter_brightness: 0.0
   jitter_contrast: 0.0
   jitter_saturation: 0.0
+  jitter_white_balance: 0.0
+  jitter_gamma: 0.0
   shift_max_px: 0
   shift_stage2: true
   rotate_probability: 0.5
@@ -65,6 +67,7 @@ paper:
   model_storage: float16
   cache_frames: true
   backbone_weights: ''
+  init_from: ''
 cpu:
   model:
     input_width: 160
@@ -109,6 +112,8 @@ cpu:
   jitter_brightness: 0.3
   jitter_contrast: 0.3
   jitter_saturation: 0.3
+  jitter_white_balance: 0.0
+  jitter_gamma: 0.0
   shift_max_px: 24
   shift_stage2: true
   rotate_probability: 0.5
@@ -125,6 +130,7 @@ cpu:
   model_storage: float16
   cache_frames: true
   backbone_weights: ''
+  init_from: ''
 demo:
   model:
     input_width: 160
@@ -169,6 +175,8 @@ demo:
   jitter_brightness: 0.3
   jitter_contrast: 0.3
   jitter_saturation: 0.3
+  jitter_white_balance: 0.0
+  jitter_gamma: 0.0
   shift_max_px: 24
   shift_stage2: true
   rotate_probability: 0.5
@@ -185,3 +193,4 @@ demo:
   model_storage: float16
   cache_frames: true
   backbone_weights: ''
+  init_from: ''

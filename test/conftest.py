@@ -41,11 +41,14 @@ def _module_temp_folders_removed(request, tmp_path_factory):
             shutil.rmtree(path, ignore_errors=True)
 
 
-def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0) -> Path:
+def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0,
+                    weight_bias: float | None = None) -> Path:
     """Save an untrained (seeded) network as a checkpoint: real file, real loader.
 
     Stored as model.pt is (large tensors in float16, ~46 MB instead of ~91 MB: the suite's
-    three workers hold several at once on CI machines with little disk).
+    three workers hold several at once on CI machines with little disk). ``weight_bias``
+    sets the weighting CNN's output bias: +5 trusts every cell (weights ~1), -5 almost none
+    (~0.007), so of two such maps the first has the higher quality on any frame.
     """
     import numpy as np
     import torch
@@ -59,10 +62,35 @@ def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int =
     torch.manual_seed(seed)
     net = StructPoseNet(ModelConfig(input_width=width, input_height=height))
     net.set_scene_statistics([0.5, -0.2, 1.0], 2.0)
+    if weight_bias is not None:
+        with torch.no_grad():
+            net.weight_net[-1].bias.fill_(weight_bias)
     K = resize_intrinsics(np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]]),
                           (640, 480), (width, height))
     return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test"},
                            half=True)
+
+
+#: The second map's scene frame in its own frame ``map_floor2`` (x y z qx qy qz qw).
+MAP_SITE_OFFSET = [0.5, -1.0, 3.0, 0.0, 0.0, 0.7071068, 0.7071068]
+
+
+def make_map_site(root: Path, broken: bool = False) -> Path:
+    """A map set file ``root/site.yaml`` of untrained maps; returns ``root``.
+
+    ``unsure`` (weights ~0.007, in the default frame), with ``broken`` a map ``gone`` whose
+    checkpoint is missing, and ``sure`` (weights ~1, in ``map_floor2`` at
+    :data:`MAP_SITE_OFFSET`), which has the higher quality on any frame.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    make_checkpoint(root / "sure.pt", weight_bias=5.0)
+    make_checkpoint(root / "unsure.pt", weight_bias=-5.0)
+    (root / "site.yaml").write_text(
+        "maps:\n  - {name: unsure, model: unsure.pt}\n"
+        + ("  - {name: gone, model: missing.pt}\n" if broken else "")
+        + f"  - {{name: sure, model: sure.pt, frame_id: map_floor2, scene_to_map: "
+          f"{MAP_SITE_OFFSET}}}\n")
+    return root
 
 
 @pytest.fixture

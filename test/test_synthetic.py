@@ -183,3 +183,47 @@ def test_validation_sequence_is_displaced_like_the_test_sequence_but_not_it(tmp_
     assert far[0] > 0.05 and far[1] > 3.0
     assert 0.5 < far[0] / test[0] < 2.0
     assert np.abs(plan.poses["seq-04"][:, :3, 3] - plan.poses["seq-03"][:, :3, 3]).max() > 0.3
+
+
+def _views(room, plan, size=(160, 120)):
+    """Colour and depth of 6 poses of the plan's first sequence, in ``room``."""
+    K = SyntheticConfig(image_size=size, color_K=(131.25, 131.25, 79.5, 59.5)).K
+    poses = plan.poses[plan.train[0]][::40]
+    views = [render_view(room, pose, K, size) for pose in poses]
+    return np.stack([v[0] for v in views]).astype(int), np.stack([v[1] for v in views])
+
+
+def test_a_changed_room_keeps_its_camera_paths_walls_and_unchanged_parts() -> None:
+    base = SyntheticConfig(seed=2)
+    plan = plan_scene(base)
+    rgb, depth = _views(plan.room, plan)
+    for change in ("objects", "texture", "light"):
+        changed = plan_scene(SyntheticConfig(seed=2, change=(change,)))
+        for name, poses in plan.poses.items():
+            np.testing.assert_array_equal(changed.poses[name], poses)
+        rgb2, depth2 = _views(changed.room, changed)
+        both = np.isfinite(depth) & np.isfinite(depth2)
+        depth_moved = float(np.mean(np.abs(depth2[both] - depth[both]) > 1e-3))
+        colour_moved = float(np.mean(np.abs(rgb2 - rgb).max(axis=-1) > 8))
+        if change == "objects":
+            moved = np.abs(changed.room.boxes - plan.room.boxes).max(axis=(1, 2))
+            assert 1 <= np.sum(moved > 0) <= 2
+            shifts = np.linalg.norm((changed.room.boxes - plan.room.boxes)[:, 0], axis=1)
+            assert np.all((shifts == 0) | ((shifts >= 0.4) & (shifts <= 0.8 + 1e-9)))
+            assert np.all(changed.room.boxes[moved > 0][:, 1, 2] < 1.0)   # under the cameras
+            assert 0.0 < depth_moved < 0.5
+        else:   # the same geometry: depth identical, colour changed
+            assert depth_moved == 0.0
+            assert colour_moved > (0.02 if change == "texture" else 0.5), change
+    with pytest.raises(ValueError, match="room change 'fog' is none of objects, texture"):
+        SyntheticConfig(change=("fog",))
+
+
+def test_make_scene_writes_a_changed_room_and_says_so(tmp_path: Path) -> None:
+    args = ["make-scene", "--seed", "1", "--train-frames", "2", "--test-frames", "1",
+            "--train-sequences", "1", "--workers", "1"]
+    assert cli.main([args[0], str(tmp_path / "day2"), *args[1:], "--change", "light"]) == 0
+    info = yaml.safe_load((tmp_path / "day2" / "scene.yaml").read_text())
+    assert info["info"]["change"] == ["light"]
+    with pytest.raises(SystemExit, match="--change: room change 'fog'"):
+        cli.main([args[0], str(tmp_path / "x"), *args[1:], "--change", "fog"])

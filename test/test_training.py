@@ -14,6 +14,7 @@ from structpose_ros.core import geometry as g
 from structpose_ros.model.checkpoint import load_checkpoint
 from structpose_ros.model.kabsch import weighted_kabsch
 from structpose_ros.model.network import camera_rays
+from structpose_ros.model.precision import cpu_flags
 from structpose_ros.tools.options import config_from_args
 from structpose_ros.tools.train import add_arguments
 from structpose_ros.training import config as tc
@@ -309,11 +310,14 @@ def test_an_old_flat_config_yaml_still_loads(tmp_path):
     assert written["solver"] == {"name": "robust", "iterations": 3, "scale_m": 0.05,
                                  "depth_prior": float("inf")}
     assert tc.from_dict(written) == cfg
-    # The flat view (describe, the resume check) keeps the old keys and values.
+    # The flat view (describe, the resume check) keeps the old keys and values; fields added
+    # since hold their defaults.
+    defaults = tc.TrainConfig().to_flat_dict()
     assert cfg.to_flat_dict() == yaml.safe_load(OLD_FLAT_CONFIG_YAML) | {
         k: v for k, v in cfg.to_flat_dict().items()
         if k in ("scene_channels", "decoder_mid16", "decoder_mid8", "depth_head16_channels",
-                 "depth_head8_channels", "weight_channels")}
+                 "depth_head8_channels", "weight_channels")} | {
+        k: defaults[k] for k in ("jitter_white_balance", "jitter_gamma", "init_from")}
     assert "  input_width = 64" in cfg.describe() and "  solver = 'robust'" in cfg.describe()
 
 
@@ -592,6 +596,9 @@ def test_train_with_holdout_chooses_the_solver_on_the_held_out_blocks(tmp_path, 
     assert "validation blocks only" in selection["sets"]["validation"]
     assert extra["solver"]["name"] in ("kabsch", "robust")
     assert any("<- chosen" in line for line in selection["table"])
+    if "avx2" in cpu_flags():   # int8 calibrated and checked on the same blocks
+        assert "checked on 2 near-path validation frames" in text
+        assert isinstance(extra["int8_calibration"]["check"]["passed"], bool)
 
 
 def test_train_with_holdout_but_no_held_out_frames_warns_and_keeps_the_solver(tmp_path,
@@ -607,6 +614,8 @@ def test_train_with_holdout_but_no_held_out_frames_warns_and_keeps_the_solver(tm
     err = capsys.readouterr().err
     assert "warning: the pose solver was not chosen (no validation frames with a pose" in err
     assert "warning: no calibrated confidence was fitted" in err
+    if "avx2" in cpu_flags():
+        assert "warning: int8 was not calibrated (no posed near-path validation frame" in err
     extra = load_checkpoint(out / "model.pt").extra
     assert extra["solver"]["name"] == "robust"       # the configured default, kept
     assert "confidence" not in extra
@@ -637,3 +646,60 @@ def test_float16_training_off_cuda_is_refused_by_name(scene, tmp_path):
         Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False, log=lambda m: None)
     with pytest.raises(tc.ConfigError, match="TrainConfig.precision must be one of"):
         tc.profile("cpu").replace(precision="int8")
+
+
+def test_a_map_update_starts_from_the_old_map_keeps_its_frame_and_checks_forgetting(
+        tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    old_room = write_tiny_scene(tmp_path / "day1", train_frames=14, test_frames=2, size=(64, 48))
+    new_room = write_tiny_scene(tmp_path / "day2", train_frames=12, test_frames=2,
+                                size=(64, 48), seed=5)
+    small = ["--profile", "cpu", "--input-width", "64", "--input-height", "48", "--batch-size",
+             "4", "--stage1-epochs", "1", "--stage2-epochs", "1", "--keep-checkpoints", "1",
+             "--no-progress"]
+    assert main(["train", str(old_room), str(tmp_path / "old"), *small]) == 0
+    old = load_checkpoint(tmp_path / "old" / "model.pt")
+    capsys.readouterr()
+    assert main(["train", str(new_room), str(tmp_path / "new"), *small, "--init-from",
+                 str(tmp_path / "old" / "model.pt")]) == 0
+    text = capsys.readouterr().out
+    assert f"weights and scene statistics from {tmp_path / 'old' / 'model.pt'}" in text
+    assert "the old map's near-path validation blocks (2 frames of" in text
+    new = load_checkpoint(tmp_path / "new" / "model.pt")
+    assert new.scene_mean == old.scene_mean and new.mean_depth == old.mean_depth
+    update = new.extra["map_update"]
+    assert update["old_source"] == str(old_room) and update["frames"] == 2
+    assert not torch.equal(new.state_dict["weight_net.0.weight"],
+                           old.state_dict["weight_net.0.weight"])   # it was trained on
+    bigger = [*small[:2], "--input-width", "80", "--input-height", "64", *small[6:]]
+    assert main(["train", str(new_room), str(tmp_path / "bad"), *bigger, "--init-from",
+                 str(tmp_path / "old" / "model.pt")]) == 1
+    err = capsys.readouterr().err
+    assert "its network differs from this config's (input_width 64 there, 80 here" in err
+
+
+def test_white_balance_and_gamma_jitter_change_colour_only_when_enabled():
+    from structpose_ros.training.dataset import jitter_colour
+
+    rgb = np.random.default_rng(0).integers(0, 256, (12, 16, 3), dtype=np.uint8)
+
+    def run(**kw):
+        rng = np.random.default_rng(7)
+        return jitter_colour(rgb, rng, 0.3, 0.3, 0.3, **kw), rng.random()
+
+    plain, after_plain = run()
+    wb, after_wb = run(white_balance=0.3)
+    assert after_wb != after_plain   # two gains drawn, only when enabled
+    ratio = wb / np.maximum(plain, 1e-6)
+    keep = (plain > 0.05) & (plain < 0.7)   # away from 0 and from clipping
+    for c in (0, 2):   # red and blue scaled by one gain each, green untouched
+        assert np.ptp(ratio[..., c][keep[..., c]]) < 1e-4
+        assert 0.7 - 1e-6 <= ratio[..., c][keep[..., c]].mean() <= 1.3 + 1e-6
+    np.testing.assert_array_equal(wb[..., 1], plain[..., 1])
+    g, _ = run(gamma=0.5)
+    exponent = np.log(g[keep]) / np.log(plain[keep])
+    assert np.ptp(exponent) < 1e-3 and 1 / 1.5 - 1e-6 <= exponent.mean() <= 1.5 + 1e-6
+    np.testing.assert_array_equal(run(white_balance=0.3)[0], wb)   # deterministic
+    with pytest.raises(tc.ConfigError, match="jitter_white_balance must be < 1"):
+        tc.profile("cpu").replace(jitter_white_balance=1.0)

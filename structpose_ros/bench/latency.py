@@ -11,7 +11,10 @@ machine. The CPU's model and ISA flags are printed first.
 With ``--checkpoint`` (and ``--scene``, a scene folder with a test split) it also runs the
 trained model at its own input size on up to ``--frames`` test frames in each precision and
 prints the pose agreement with float32 (median and max position / rotation difference) and
-the change in median error.
+the change in median error. A map set file for ``--checkpoint``
+(:mod:`structpose_ros.pipeline.map_set`) gives instead the cost of its maps: the median
+predict time on those frames with the first 1, 2, ... maps answering, and the resident
+memory each map adds as it loads.
 """
 
 from __future__ import annotations
@@ -192,8 +195,50 @@ def run(args: LatencyOptions) -> int:
                     f"{'-':>10}" if math.isnan(row[s]) else f"{base[s] / row[s]:>10.2f}"
                     for s in STAGES))
     if args.checkpoint:
-        print(agreement_table(args, others))
+        from structpose_ros.pipeline.config import is_map_set
+
+        print(map_set_table(args) if is_map_set(args.checkpoint)
+              else agreement_table(args, others))
     return 0
+
+
+def map_set_table(args: LatencyOptions) -> str:
+    """The map set's predict time with 1..N answering maps and the memory of each, as text."""
+    from pathlib import Path
+
+    from structpose_ros.core.environment import resident_bytes
+    from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.pipeline.map_set import MapSet
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    source = FrameSource(args.scene, SourceConfig(split="test", max_frames=args.frames))
+    frames = [source.get(i) for i in range(len(source))]
+    added: list[float] = []
+
+    def load(path: Path) -> Relocalizer:
+        before = resident_bytes()
+        model = Relocalizer(path, args.device, log=lambda _m: None)
+        added.append((resident_bytes() - before) / 2**20)
+        return model
+
+    maps = MapSet(args.checkpoint, "map", load, log=lambda _m: None)
+    lines = [f"{args.checkpoint}: {len(maps.maps)} maps on {len(frames)} test frames of "
+             f"{args.scene}:"]
+    one = float("nan")
+    for k in range(1, len(maps.maps) + 1):
+        maps.restrict(",".join(maps.names[:k]))
+        for f in frames[:2]:
+            maps.predict(f.rgb, f.K)
+        seconds = []
+        for f in frames:
+            t0 = time.perf_counter()
+            maps.predict(f.rgb, f.K)
+            seconds.append(time.perf_counter() - t0)
+        ms = statistics.median(seconds) * 1e3
+        one = ms if k == 1 else one
+        lines.append(f"  {k} map(s) answering: predict {ms:.1f} ms ({ms / one:.2f}x one map); "
+                     f"map {maps.names[k - 1]!r} added {added[k - 1]:.0f} MB resident")
+    return "\n".join(lines)
 
 
 def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:

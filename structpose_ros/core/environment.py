@@ -1,4 +1,6 @@
-"""Process set-up that must happen before torch is imported, done by the entry points only.
+"""Process facts: set-up before torch is imported, and a process's resident memory.
+
+The set-up is done by the entry points only.
 
 On 2-thread CPUs OpenMP threads that spin-wait between ops stall tiny ops by ~15 ms and take
 the CPU from the executor and the camera driver; ``OMP_WAIT_POLICY=PASSIVE`` makes them
@@ -24,3 +26,15 @@ def prepare_process() -> None:
               "not take effect", file=sys.stderr)
     for key, value in PROCESS_ENVIRONMENT.items():
         os.environ.setdefault(key, value)
+
+
+def resident_bytes(pid: int | str = "self") -> int:
+    """Resident memory of process ``pid`` (Linux /proc), 0 when it is gone or unknown."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0

@@ -18,7 +18,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import string
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache, partial
 from pathlib import Path
 
@@ -43,6 +43,13 @@ from structpose_ros.datasets.sevenscenes import (
 
 #: 16-bit depth value meaning "no measurement" (7-Scenes documentation).
 INVALID_DEPTH_MM = 65535
+#: What :func:`change_room` can change -> what it does.
+ROOM_CHANGES = {
+    "objects": "two pieces of floor furniture moved 0.4-0.8 m across the floor",
+    "texture": "one wall without a window or screen re-textured (repainted, new posters)",
+    "light": "the ceiling lamp moved and 1.5x as strong, the window's light from another "
+             "direction, 0.7x the ambient light",
+}
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,8 @@ class SyntheticConfig:
         max_range_m: depth beyond this is invalid (Kinect far limit).
         test_offset_m: how far test paths run from the training routes they follow.
         test_offset_deg: how far test cameras are turned from those routes.
+        change: what differs from the room of ``seed`` (:data:`ROOM_CHANGES`): the same
+            room on another day, seen along the same camera paths.
     """
 
     seed: int = 0
@@ -80,6 +89,12 @@ class SyntheticConfig:
     max_range_m: float = 6.0
     test_offset_m: float = 0.12
     test_offset_deg: float = 4.0
+    change: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.change if c not in ROOM_CHANGES]
+        if unknown:
+            raise ValueError(f"room change {unknown[0]!r} is none of {', '.join(ROOM_CHANGES)}")
 
     @property
     def K(self) -> np.ndarray:
@@ -118,6 +133,7 @@ class Room:
     col0: np.ndarray               # (F,) float32 atlas column of the face's texel (0, 0)
     row0: np.ndarray               # (F,) float32 atlas row of the face's texel (0, 0)
     atlas: np.ndarray = field(repr=False)  # (Ha, Wa, 4) uint8: RGB, 255 where depth valid
+    light_power: float = 0.6       # the point light's strength (shade at 1 m, head on)
 
 
 def _smooth(rng: np.random.Generator, s: np.ndarray, amplitude: float) -> np.ndarray:
@@ -252,8 +268,11 @@ def _pack(sizes: list[tuple[int, int]], pad: int = 2) -> tuple[np.ndarray, tuple
     return corners, (width, y + shelf)
 
 
-def make_room(seed: int, texel_m: float = 0.006) -> Room:
-    """Build the room of a seed: 4-7 x 3.5-6 x 2.4-3 m, 5-8 objects, textured faces, lights."""
+def make_room(seed: int, texel_m: float = 0.006, change: tuple[str, ...] = ()) -> Room:
+    """Build the room of a seed: 4-7 x 3.5-6 x 2.4-3 m, 5-8 objects, textured faces, lights.
+
+    ``change``: :func:`change_room` applied (the unchanged room is the same either way).
+    """
     rng = np.random.default_rng([seed, 7])
     size = np.array([rng.uniform(4.0, 7.0), rng.uniform(3.5, 6.0), rng.uniform(2.4, 3.0)])
     lo = np.array([rng.uniform(-1, 1) - size[0] / 2, rng.uniform(-1, 1) - size[1] / 2, 0.0])
@@ -297,12 +316,67 @@ def make_room(seed: int, texel_m: float = 0.006) -> Room:
     for (c, r), tex in zip(corners, textures):
         atlas[r:r + tex.shape[0], c:c + tex.shape[1]] = tex
     col = [np.array([r[k] for r in rows], np.float32) for k in range(1, 9)]
-    return Room(lo=lo, hi=hi, boxes=boxes, light=light, texel_m=texel_m,
+    room = Room(lo=lo, hi=hi, boxes=boxes, light=light, texel_m=texel_m,
                 axis=np.array([r[0] for r in rows], np.intp), sign=col[0], face_light=col[1],
                 plane=np.array(planes),
                 u0=col[2], v0=col[3], sign_u=col[4], sign_v=col[5], width=col[6],
                 height=col[7], col0=corners[:, 0].astype(np.float32),
                 row0=corners[:, 1].astype(np.float32), atlas=atlas)
+    return change_room(room, change, seed) if change else room
+
+
+def _in_plane_axes(axis: int) -> tuple[int, int]:
+    """The (u, v) axes of a face whose normal lies along ``axis`` (see :class:`Room`)."""
+    return (0, 1) if axis == 2 else (1 - axis, 2)
+
+
+def change_room(room: Room, change: tuple[str, ...], seed: int) -> Room:
+    """``room`` on another day: each of ``change`` (:data:`ROOM_CHANGES`), drawn from ``seed``.
+
+    The geometry of walls, floor and ceiling stays, so camera paths through the room do;
+    moved furniture stays below 1 m, away from the cameras (1.3 m and up).
+    """
+    rng = np.random.default_rng([seed, 23])
+    boxes, plane = room.boxes.copy(), room.plane.copy()
+    u0, v0, atlas = room.u0.copy(), room.v0.copy(), room.atlas.copy()
+    face_light, light, power = room.face_light, room.light, room.light_power
+    if "objects" in change:
+        floor = [i for i, b in enumerate(boxes) if b[0, 2] <= room.lo[2] + 1e-9]
+        for i in list(rng.permutation(floor))[:2]:
+            for _ in range(50):
+                angle, dist = rng.uniform(0, 2 * np.pi), rng.uniform(0.4, 0.8)
+                d = np.array([np.cos(angle) * dist, np.sin(angle) * dist, 0.0])
+                moved = boxes[i] + d
+                others = [b for j, b in enumerate(boxes) if j != i]
+                inside = np.all(moved[0] >= room.lo) and np.all(moved[1] <= room.hi)
+                if inside and all(np.any(moved[0] >= b[1] + 0.1) or np.any(moved[1] <= b[0] - 0.1)
+                                  for b in others):
+                    boxes[i] = moved
+                    for f in range(6 * (i + 1), 6 * (i + 2)):   # face 6 * box + 2 * axis + side
+                        ua, va = _in_plane_axes(int(room.axis[f]))
+                        plane[f] += d[room.axis[f]]
+                        u0[f] += np.float32(d[ua])
+                        v0[f] += np.float32(d[va])
+                    break
+    if "texture" in change:
+        walls = [f for f in range(6) if room.axis[f] != 2 and atlas[
+            int(room.row0[f]):int(room.row0[f] + room.height[f]),
+            int(room.col0[f]):int(room.col0[f] + room.width[f]), 3].min() == 255]
+        f = int(rng.choice(walls))
+        w, h = int(room.width[f]), int(room.height[f])
+        tex, _ = _face_texture(rng, w, h, room.texel_m, "wall")
+        atlas[int(room.row0[f]):int(room.row0[f]) + h,
+              int(room.col0[f]):int(room.col0[f]) + w, :3] = tex.astype(np.uint8)
+    if "light" in change:
+        size = room.hi - room.lo
+        light = room.lo + size * [rng.uniform(0.2, 0.8), rng.uniform(0.2, 0.8), 0.95]
+        sun = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 1.5)])
+        sun /= np.linalg.norm(sun)
+        normals = np.eye(3)[room.axis] * room.sign[:, None]
+        face_light = (0.7 * 0.3 + 0.25 * np.maximum(0.0, normals @ sun)).astype(np.float32)
+        power = 1.5 * room.light_power
+    return replace(room, boxes=boxes, plane=plane, u0=u0, v0=v0, atlas=atlas,
+                   face_light=face_light, light=light, light_power=power)
 
 
 @lru_cache(maxsize=8)
@@ -430,7 +504,7 @@ def render_view(room: Room, pose_cam_to_world: np.ndarray, K: np.ndarray,
     lin = lx * dr[0] + ly * dr[1] + lz * dr[2]
     dist2 = float(to_light @ to_light) + t * (t * ray_norm * ray_norm - 2.0 * lin)
     dist = np.sqrt(np.maximum(dist2, 1e-6))
-    shade = room.face_light[face] + (0.6 * facing.astype(np.float32))[face] / (
+    shade = room.face_light[face] + (room.light_power * facing.astype(np.float32))[face] / (
         dist * (1.0 + dist2 * (1 / 16.0)))
     rgb = cv2.multiply(texel[..., :3], cv2.merge([shade.reshape(h, w)] * 3), dtype=cv2.CV_8U)
     cos_view = np.abs(room.plane - np.asarray(o)[room.axis]).astype(np.float32)[face] / (
@@ -507,7 +581,7 @@ def plan_scene(config: SyntheticConfig) -> ScenePlan:
     training route k + 1 (cyclically) with wobble of its own seed, so it is neither a test
     sequence nor a copy of one.
     """
-    room = make_room(config.seed, config.texel_m)
+    room = make_room(config.seed, config.texel_m, config.change)
     train = [f"seq-{i + 1:02d}" for i in range(config.train_sequences)]
     test = [f"seq-{i + 1 + config.train_sequences:02d}" for i in range(config.test_sequences)]
     poses = {}
@@ -543,7 +617,7 @@ def train_test_gap(train_poses: np.ndarray, test_poses: np.ndarray) -> tuple[flo
     return float(np.median(dist.min(axis=1))), float(np.median(rot))
 
 
-_WORKER_ROOM: dict[tuple[int, float], Room] = {}
+_WORKER_ROOM: dict[tuple[int, float, tuple[str, ...]], Room] = {}
 _PNG_COLOR = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
               cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER,
               cv2.IMWRITE_PNG_FILTER_PAETH]
@@ -552,10 +626,10 @@ _PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRIT
 
 def _render_and_write(config: SyntheticConfig, stem: str) -> None:
     """Render the frame whose pose file ``stem.pose.txt`` exists; write colour and depth."""
-    key = (config.seed, config.texel_m)
+    key = (config.seed, config.texel_m, config.change)
     if key not in _WORKER_ROOM:
         _WORKER_ROOM.clear()
-        _WORKER_ROOM[key] = make_room(config.seed, config.texel_m)
+        _WORKER_ROOM[key] = make_room(config.seed, config.texel_m, config.change)
     rgb, depth = render_view(_WORKER_ROOM[key], read_pose_file(f"{stem}.pose.txt"), config.K,
                              config.image_size, config.min_range_m, config.max_range_m)
     # Lossless PNG, tuned for speed (about 25 ms a frame instead of 50 at the default level
@@ -591,7 +665,8 @@ def write_scene(out: str | Path, config: SyntheticConfig, progress: bool = True,
             "".join(f"sequence{int(n[4:])}\n" for n in names))
     save_config(out, SceneConfig(color_K=config.color_K, depth_K=config.color_K,
                                  depth_registered=True, image_size=config.image_size),
-                info={"generator": "structpose make-scene", "seed": config.seed},
+                info={"generator": "structpose make-scene", "seed": config.seed,
+                      **({"change": list(config.change)} if config.change else {})},
                 fields=["color_K", "depth_registered", "image_size", "depth_scale_m"])
     stems = []
     for name, poses in plan.poses.items():
@@ -599,7 +674,7 @@ def write_scene(out: str | Path, config: SyntheticConfig, progress: bool = True,
         for i, pose in enumerate(poses):
             stems.append(str(out / name / f"frame-{i:06d}"))
             write_pose_file(f"{stems[-1]}.pose.txt", pose)
-    _WORKER_ROOM[(config.seed, config.texel_m)] = plan.room
+    _WORKER_ROOM[(config.seed, config.texel_m, config.change)] = plan.room
     bar = tqdm(total=len(stems), desc=f"make-scene {out.name}", unit="frame",
                disable=not progress)
     if workers <= 1:

@@ -22,6 +22,7 @@ from structpose_ros.model.checkpoint import Checkpoint
 from structpose_ros.model.config import SolverConfig
 from structpose_ros.model.covariance_scale import resolve_covariance_scale
 from structpose_ros.model.relocalizer import Relocalizer
+from structpose_ros.pipeline.map_set import MapPrediction, MapSet
 
 
 @dataclass
@@ -94,3 +95,47 @@ class StructposeEstimator:
                                   depth=depth_m if self.measured_depth else None)
         return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
                         prediction_maps(pred), None if self.uniform_weights else pred)
+
+
+class MapSetEstimator:
+    """A map set (:mod:`structpose_ros.pipeline.map_set`): each frame posed by its best map.
+
+    The frames' ground truth is in the scene frame of the map ``expected`` (the map of the
+    area they were recorded in; "" = a map whose scene_to_map is the identity). Every pose,
+    whichever map answered, is moved from the maps' shared frame into that scene frame, so a
+    wrong choice counts with its real error. ``map_name`` of the estimate's prediction names
+    the map that answered.
+    """
+
+    def __init__(self, maps: MapSet, expected: str = "", measured_depth: bool = False) -> None:
+        self.maps = maps
+        self.expected = expected
+        if expected and expected not in maps.names:
+            raise ValueError(f"expected map {expected!r} is no map of {maps.path}; maps: "
+                             f"{', '.join(maps.names)}")
+        offset = next((m.spec.scene_to_map for m in maps.maps if m.name == expected), np.eye(4))
+        self._to_scene = np.linalg.inv(offset)
+        self.measured_depth = measured_depth
+        self.name = f"structpose map set ({', '.join(m.name for m in maps.candidates)})"
+        self.input_size = maps.first.input_size
+        self.confidence = None
+        self.covariance_scale: CovarianceScale | None = None
+
+    def __call__(self, rgb: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None = None
+                 ) -> Estimate:
+        """The best map's pose of one frame, in the expected map's scene frame."""
+        from dataclasses import replace
+
+        pred = self.maps.predict(rgb, K, depth=depth_m if self.measured_depth else None)
+        T = self._to_scene
+        pred = replace(pred, pose_cam_to_world=T @ pred.pose_cam_to_world,
+                       scene_coords=(pred.scene_coords @ T[:3, :3].T + T[:3, 3]).astype(
+                           np.float32))
+        return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
+                        prediction_maps(pred), pred)
+
+
+def answered_map(estimate: Estimate) -> str:
+    """The map that answered an estimate of :class:`MapSetEstimator` ("" for other ones)."""
+    return estimate.prediction.map_name if isinstance(estimate.prediction, MapPrediction) \
+        else ""

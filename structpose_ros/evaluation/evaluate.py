@@ -38,6 +38,7 @@ import csv
 import json
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,7 @@ from structpose_ros.evaluation.covariance_fit import (
     covariance_coverage,
     mahalanobis_sq,
 )
-from structpose_ros.evaluation.estimators import Estimate, Estimator
+from structpose_ros.evaluation.estimators import Estimate, Estimator, answered_map
 from structpose_ros.evaluation.plots import (
     ExampleFrame,
     cumulative_error_plot,
@@ -86,7 +87,7 @@ FRAME_COLUMNS = ["frame", "stamp_ns", "ok", "position_error_m", "rotation_error_
                  "gt_endpoint_error_weighted_m", "oracle_depth_position_error_m",
                  "oracle_scene_position_error_m", "cov_mahalanobis_sq_position", "est_x",
                  "est_y", "est_z", "est_qx", "est_qy", "est_qz", "est_qw", "gt_x", "gt_y",
-                 "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw"]
+                 "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw", "map"]
 #: Largest width of the images kept for the example figure (pixels).
 EXAMPLE_WIDTH = 320
 
@@ -153,6 +154,8 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
         row: dict[str, Any] = {"frame": frame.name, "stamp_ns": frame.stamp_ns, "ok": est.ok,
                                "position_error_m": pos, "rotation_error_deg": rot,
                                "quality": est.quality, "time_s": dt}
+        if answered_map(est):
+            row["map"] = answered_map(est)
         if est.maps:
             row.update(_map_diagnostics(est, frame, size, uniform_weights, depth_acc,
                                         rings))
@@ -185,6 +188,8 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
                                          "event": confidence.describe()}
     if rings[0]:
         result.summary["border_rings"] = mt.ring_summary(*rings)
+    if "map" in rows[0]:
+        result.summary["map_choice"] = map_choice(rows, getattr(estimator, "expected", ""))
     if scale is not None:
         result.summary["covariance"] = covariance_summary(result.covariance, scale, min_quality)
     return result
@@ -316,6 +321,15 @@ def summarise(result: EvaluationResult, depth_acc: mt.DepthAccumulator | None = 
     return summary
 
 
+def map_choice(rows: list[dict[str, Any]], expected: str) -> dict[str, Any]:
+    """How often each map answered and, with the ``expected`` map, the share it did."""
+    answers = Counter(str(r["map"]) for r in rows)
+    out: dict[str, Any] = {"answers": dict(answers), "expected": expected}
+    if expected:
+        out["right_share"] = answers[expected] / len(rows)
+    return out
+
+
 def format_covariance(c: dict[str, Any]) -> list[str]:
     """Printable lines of :func:`covariance_summary`."""
     head = f"  covariance          {c['frames']} frames with quality >= {c['min_quality']:g}"
@@ -409,6 +423,12 @@ def format_summary(s: dict[str, Any]) -> str:
             lines.append(f"    refuse worst {100 * r['refused']:3.0f} %: {r['kept']:4d} kept, "
                          f"median {r['median_position_m']:.3f} m, p90 "
                          f"{r['p90_position_m']:.3f} m, median {r['median_rotation_deg']:.2f} deg")
+    mc = s.get("map_choice")
+    if mc:
+        lines.append("  maps answering      " + ", ".join(
+            f"{n} {c}" for n, c in mc["answers"].items())
+            + (f"; the expected map {mc['expected']!r} answered {100 * mc['right_share']:.1f} %"
+               if mc["expected"] else ""))
     pub = s.get("published")
     if pub:
         lines.append(f"  published           {100 * pub['share']:.1f} % at quality >= "

@@ -4,6 +4,8 @@
   (truncated at 1 m) and rotation error (truncated at 25 degrees), one curve per method.
 * :func:`learning_curve_plot`: median position and rotation error against training minutes
   (``bench mapping``), one line per evaluation set.
+* :func:`photometric_plot`: median errors per photometric change of the frames, against the
+  unchanged frames' (``evaluate --photometric``).
 * :func:`reliability_diagram`: the calibrated confidence's predicted probability against the
   observed frequency of poses within its tolerance, per bin, with the frame count per bin.
 * :func:`example_grid`: example frames like the paper's qualitative figures - image,
@@ -154,6 +156,28 @@ def learning_curve_plot(minutes: list[float], sets: dict[str, list[tuple[float, 
         ax.set_xlabel("training minutes")
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    return _save(fig, path, title, dpi=100)
+
+
+def photometric_plot(summaries: dict[str, dict[str, Any]], path: str | Path,
+                     growth_limit: float, title: str = "") -> Path:
+    """Median position and rotation error per photometric change, unchanged frames first.
+
+    The dashed line is the unchanged frames' error grown by ``growth_limit``.
+    """
+    path = Path(path)
+    names = list(summaries)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in ((axes[0], "median_position_m", "median position error (m)"),
+                           (axes[1], "median_rotation_deg", "median rotation error (degrees)")):
+        values = [summaries[n][key] for n in names]
+        ax.bar(range(len(names)), values, color=["C7"] + ["C0"] * (len(names) - 1))
+        ax.axhline(values[0] * (1 + growth_limit), color="C3", linestyle="--",
+                   label=f"unchanged +{growth_limit:.0%}")
+        ax.set_xticks(range(len(names)), names, rotation=30, ha="right")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
     axes[1].legend(fontsize=8)
     return _save(fig, path, title, dpi=100)
 

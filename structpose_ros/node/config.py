@@ -25,7 +25,7 @@ from structpose_ros.core.publish import DEFAULT_MIN_QUALITY
 from structpose_ros.core.robot_frames import RobotFrames, transform_from_list
 from structpose_ros.model.config import PRECISIONS, SOLVERS
 from structpose_ros.node.initial_pose import AutoInitialPose
-from structpose_ros.pipeline.config import ProcessorConfig
+from structpose_ros.pipeline.config import ProcessorConfig, is_map_set
 
 #: QoS choices of the input subscriptions: name -> what it means.
 QOS_CHOICES = {
@@ -187,7 +187,12 @@ class NodeConfig:
     """The node's parameters, validated; each field is one parameter, defined once here."""
 
     model_path: str = param("", _string,
-        "Checkpoint file written by 'structpose train' (required).", read_only=True)
+        "Checkpoint file written by 'structpose train' (required), or a map set file (.yaml: "
+        "several checkpoints, each frame posed by the map whose quality is highest; README, "
+        "'Map sets').", read_only=True)
+    map_hint: str = param("", _string,
+        "With a map set: the maps that may answer, comma-separated names (the floor the robot "
+        "knows it is on); '' = all.")
     device: str = param("auto", _device,
         f"Where the model runs: {DEVICE_HELP}.", read_only=True)
     precision: str = param("auto", _choice(PRECISIONS),
@@ -358,6 +363,19 @@ class NodeConfig:
         """The frame processor's settings (``camera``: the checkpoint's training camera)."""
         return ProcessorConfig(self.frames(), covariance_scale, self.min_quality, self.rectify,
                                camera, self.intrinsics_tolerance, self.gate_config())
+
+    def require_map_options(self) -> None:
+        """ConfigError for a map_hint without a map set, or a scene_to_map with one.
+
+        With a map set, each map's scene_to_map is in the map set file.
+        """
+        if not is_map_set(self.model_path):
+            if self.map_hint:
+                raise ConfigError(f"parameter map_hint {self.map_hint!r} needs a map set in "
+                                  f"model_path, got the checkpoint {self.model_path}")
+        elif not np.allclose(transform_from_list(self.scene_to_map), np.eye(4)):
+            raise ConfigError("parameter scene_to_map must stay the identity with a map set "
+                              f"({self.model_path}): each map's scene_to_map is in the file")
 
     def require_model(self) -> None:
         """ConfigError unless ``model_path`` is set."""

@@ -38,6 +38,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,7 @@ from rclpy.parameter import Parameter
 from rclpy.timer import Timer
 from std_srvs.srv import Trigger
 
+from structpose_ros.core.covariance import CovarianceScale
 from structpose_ros.core.robot_frames import RobotPose
 from structpose_ros.model.covariance_scale import resolve_covariance_scale
 from structpose_ros.model.relocalizer import Relocalizer
@@ -63,6 +65,7 @@ from structpose_ros.node.runtime import (
 )
 from structpose_ros.node.trigger import TriggerService
 from structpose_ros.pipeline.config import ProcessorConfig
+from structpose_ros.pipeline.map_set import MapSet, MapSetError, describe_maps, open_models
 from structpose_ros.pipeline.processor import (
     REJECT_REASONS,
     Admitted,
@@ -115,11 +118,19 @@ class Relocalization:
             {p.name: node.get_parameter(p.name).value for p in PARAMETERS})
         self.config.require_model()
         self.log.info(f"config: {self.config}")
-        self.relocalizer = Relocalizer(self.config.model_path, self.config.device,
-                                       log=self.log.info, solver=self.config.solver,
-                                       precision=self.config.precision)
+        self.config.require_map_options()
+        #: The first map's model with a map set (its device, precision, camera stand for all).
+        self.relocalizer: Relocalizer
+        #: The map set when model_path names one (else None: one model).
+        self.maps: MapSet | None
+        self.relocalizer, self.maps = open_models(self.config.model_path, self.config.map_frame,
+                                                  self._load_model, log=self.log.error)
+        if self.maps is not None:
+            self.maps.restrict(self.config.map_hint)
+            self.log.info(f"map set {self.config.model_path}: {describe_maps(self.maps.maps)}")
         self.log.info(f"pose solver: {self.relocalizer.solver.describe()}")
-        self.processor = FrameProcessor(self.relocalizer, self._processor_config(self.config))
+        self.processor = FrameProcessor(self.maps or self.relocalizer,
+                                        self._processor_config(self.config))
         self.stats = NodeStats()
         self.throttle = ReasonThrottle(self.config.log_throttle)
         self.intake = Intake(node, self.config, self.processor, self.stats, self.throttle,
@@ -128,6 +139,8 @@ class Relocalization:
         self.last_auto: float | None = None
         self.last_refusal = ""
         self.last_rejected = 0
+        #: The map of the last published pose (map sets).
+        self.last_map = ""
         self.outputs = Outputs(node, self.config)
         self.trigger: TriggerService | None = None
         self.timer: Timer | None = None
@@ -138,10 +151,20 @@ class Relocalization:
         self.publishing = threading.Lock()
         node.add_on_set_parameters_callback(self._on_set_parameters)
 
+    def _load_model(self, path: str | Path) -> Relocalizer:
+        config = self.config
+        return Relocalizer(path, config.device, log=self.log.info, solver=config.solver,
+                           precision=config.precision)
+
     def _processor_config(self, config: NodeConfig) -> ProcessorConfig:
-        scale, self.cov_source = resolve_covariance_scale(
-            config.position_covariance_scale, config.rotation_covariance_scale,
-            self.relocalizer.checkpoint.extra, self.relocalizer.solver.name)
+        def scale_of(model: Relocalizer) -> tuple[CovarianceScale, str]:
+            return resolve_covariance_scale(
+                config.position_covariance_scale, config.rotation_covariance_scale,
+                model.checkpoint.extra, model.solver.name)
+
+        scale, self.cov_source = scale_of(self.relocalizer)
+        if self.maps is not None:
+            self.maps.set_covariance_scales(lambda model: scale_of(model)[0])
         return config.processor_config(scale, self.relocalizer.camera)
 
     # -- stages ----------------------------------------------------------------------------
@@ -195,9 +218,16 @@ class Relocalization:
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         try:
             config = self.config.updated({p.name: p.value for p in params})
+            config.require_map_options()
+            if self.maps is not None:
+                self.maps.candidate_names(config.map_hint)   # MapSetError for an unknown one
             processor_config = self._processor_config(config)
-        except ConfigError as err:
+        except (ConfigError, MapSetError) as err:
             return SetParametersResult(successful=False, reason=str(err))
+        if self.maps is not None and config.map_hint != self.config.map_hint:
+            self.maps.restrict(config.map_hint)
+            self.log.info(f"map hint {config.map_hint!r}: maps "
+                          f"{describe_maps(self.maps.candidates)} answer")
         self.config = self.intake.config = config
         self.processor.config = processor_config
         self.throttle.period = config.log_throttle
@@ -286,21 +316,26 @@ class Relocalization:
                 self.log.info(f"no pose: {out.decision.detail}")
             return
         if out.candidate is not None and self.requests.pending(job.arrival):
-            self._publish_initial_pose(out.candidate, stamp_ns, "trigger", job.arrival)
+            self._publish_initial_pose(out.candidate, stamp_ns, "trigger",
+                                       out.map_frame or config.map_frame, job.arrival)
         pose = out.decision.pose
         if pose is None:
             self._reject(out.reason, out.decision.detail, out.frame_id)
             return
         t1 = time.perf_counter()
-        self.outputs.publish_pose(pose, stamp_ns, config.map_frame)
+        frame = out.map_frame or config.map_frame
+        self.outputs.publish_pose(pose, stamp_ns, frame)
         stats.add_stage_time("publish", (time.perf_counter() - t1) * 1e3)
         stats.count_published((time.monotonic() - job.arrival) * 1e3)
+        if out.map_name:
+            self.last_map = out.map_name
+            stats.count(f"published_map_{out.map_name}")
         if config.initial_pose_auto:
             now = time.monotonic()
             if not auto_refusal(config.auto_initial_pose(), now, self.last_auto, pose.quality,
                                 pose.base_in_map, self.intake.robot_pose):
                 self.last_auto = now
-                self._publish_initial_pose(pose, stamp_ns, "auto")
+                self._publish_initial_pose(pose, stamp_ns, "auto", frame)
 
     def _count_depth(self, out: FrameOutcome) -> None:
         if not self.config.depth:
@@ -311,15 +346,14 @@ class Relocalization:
                 self.log.warning(f"depth not used, RGB only: {out.depth_detail}")
         self.stats.count("frames_rgbd" if out.depth == "rgbd" else "frames_rgb_only")
 
-    def _publish_initial_pose(self, out: RobotPose, stamp_ns: int, why: str,
+    def _publish_initial_pose(self, out: RobotPose, stamp_ns: int, why: str, frame: str,
                               arrival: float = 0.0) -> None:
-        config = self.config
-        self.outputs.publish_initial_pose(out, stamp_ns, config.map_frame)
+        self.outputs.publish_initial_pose(out, stamp_ns, frame)
         self.stats.count(f"initial_poses_{why}")
         x, y, z = out.base_in_map[:3, 3]
         yaw = np.degrees(np.arctan2(out.base_in_map[1, 0], out.base_in_map[0, 0]))
         text = (f"published on {self.outputs.initial_pose.topic_name}: x {x:.3f} y {y:.3f} "
-                f"z {z:.3f} m, yaw {yaw:.1f} deg in {config.map_frame!r}, quality "
+                f"z {z:.3f} m, yaw {yaw:.1f} deg in {frame!r}, quality "
                 f"{out.quality:.3f}, stamp {stamp_ns / 1e9:.3f}")
         if why == "trigger":
             self.requests.fulfil(text, arrival)
@@ -342,6 +376,13 @@ class Relocalization:
             "camera_info_frame_ids": str(len(self.intake.infos)),
             "gate": self.config.gate,
         })
+        if self.maps is not None:
+            values.update({
+                "map": self.last_map or "none yet",
+                "maps": ", ".join(self.maps.names),
+                "maps_answering": ", ".join(m.name for m in self.maps.candidates),
+                "maps_broken": "; ".join(self.maps.broken.values()) or "none",
+            })
         rejected = int(values["frames_rejected"])
         level, message = health(
             self.stats.health_input(now, rejected - self.last_rejected, contract or ""),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from structpose_ros.core.camera import CameraModel
 from structpose_ros.core.covariance import CovarianceScale
@@ -28,3 +29,12 @@ class ProcessorConfig:
     camera: CameraModel | None = None
     intrinsics_tolerance: float = 0.05
     gate: GateConfig = field(default_factory=GateConfig)
+
+
+#: File name endings that make a model path a map set (:mod:`structpose_ros.pipeline.map_set`).
+MAP_SET_SUFFIXES = (".yaml", ".yml")
+
+
+def is_map_set(path: str | Path) -> bool:
+    """Whether ``path`` names a map set file rather than a checkpoint."""
+    return Path(path).suffix.lower() in MAP_SET_SUFFIXES

@@ -15,6 +15,11 @@ mode, the odometry pose at its stamp. :class:`FrameProcessor` takes it in two st
    predict, the publish decision (:func:`~structpose_ros.core.publish.decide`) and the
    consistency gate (:class:`~structpose_ros.core.gate.ConsistencyGate`).
 
+With a map set (:class:`~structpose_ros.pipeline.map_set.MapSet` as the predictor) the
+chosen map's covariance factors are published, the outcome names the map and its frame, and
+the consistency gate starts afresh when the chosen map's frame changes (poses in two frames
+are not compared).
+
 Every refusal is a :class:`FrameOutcome` with a :data:`REJECT_REASONS` key, never an
 exception, so the node counts it and goes on, and replay counts it and goes on. A depth image
 that cannot be used (another ``frame_id``, another field of view, undecodable) is not a
@@ -57,6 +62,7 @@ from structpose_ros.msgs.images import is_compressed
 from structpose_ros.msgs.stamps import stamp_to_ns
 from structpose_ros.msgs.types import CameraInfoLike, CompressedImageLike, ImageLike
 from structpose_ros.pipeline.config import ProcessorConfig
+from structpose_ros.pipeline.map_set import MapPrediction
 
 #: Reasons a frame is refused -> what they mean (``rejected_<key>`` on /diagnostics): the
 #: input checks, the publish decision's ``degenerate``, the consistency gate, and the model
@@ -108,7 +114,8 @@ class FrameOutcome:
     ``gated``: the pose the consistency gate refused, if it did; ``depth``: a
     :data:`DEPTH_USE` key, with ``depth_detail`` why a depth image was refused;
     ``times_ms``: milliseconds of ``convert`` (decode, rectify), ``model`` and ``pose``
-    (decision and gate).
+    (decision and gate); ``map_name`` / ``map_frame``: the map a map set chose and the frame
+    its poses are in (``""``: one model, the configured map frame).
     """
 
     stamp_ns: int
@@ -119,6 +126,8 @@ class FrameOutcome:
     depth: str = "none"
     depth_detail: str = ""
     times_ms: dict[str, float] = field(default_factory=dict)
+    map_name: str = ""
+    map_frame: str = ""
 
     @property
     def reason(self) -> str:
@@ -162,6 +171,7 @@ class FrameProcessor:
         #: How the last frame's camera differs from the training camera (None: it does not).
         self.camera_contract: str | None = None
         self._contract_key: tuple[Any, ...] | None = None
+        self._gate_frame = ""
 
     def admit(self, image: ImageLike | CompressedImageLike, info: CameraInfoLike
               ) -> Admitted:
@@ -221,16 +231,23 @@ class FrameProcessor:
                             depth_detail=why, times_ms=times)
         t2 = time.perf_counter()
         times["model"] = (t2 - t1) * 1e3
-        decision = decide(prediction, cfg.frames, cfg.covariance_scale, cfg.min_quality)
+        scale, map_name, map_frame = cfg.covariance_scale, "", ""
+        if isinstance(prediction, MapPrediction):
+            scale = prediction.covariance_scale or scale
+            map_name, map_frame = prediction.map_name, prediction.frame_id
+        decision = decide(prediction, cfg.frames, scale, cfg.min_quality)
         gated = None
         if decision.pose is not None:
+            if map_frame != self._gate_frame:
+                self.gate, self._gate_frame = ConsistencyGate(cfg.gate), map_frame
             passed, reason = self.gate.check(decision.pose.base_in_map, odom)
             if not passed:
                 gated = decision.pose
                 decision = PublishDecision(None, decision.raw_covariance, "inconsistent",
                                            reason)
         times["pose"] = (time.perf_counter() - t2) * 1e3
-        return FrameOutcome(stamp_ns, frame_id, decision, prediction, gated, use, why, times)
+        return FrameOutcome(stamp_ns, frame_id, decision, prediction, gated, use, why, times,
+                            map_name, map_frame)
 
     def run(self, image: ImageLike | CompressedImageLike, info: CameraInfoLike,
             depth: ImageLike | CompressedImageLike | None = None,

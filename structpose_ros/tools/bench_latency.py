@@ -32,7 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "on CUDA, int8 on CPUs with AVX2, auto; default: %(default)s)")
     parser.add_argument("--checkpoint", default="",
                         help="also compare the poses of each precision with float32 for this "
-                             "trained checkpoint, at its own input size")
+                             "trained checkpoint, at its own input size; for a map set file "
+                             "(.yaml), the predict time with 1..N maps answering and each "
+                             "map's memory")
     parser.add_argument("--scene", default="", help="scene folder of --checkpoint's test frames")
     parser.add_argument("--frames", type=int, default=50, help="test frames for --checkpoint")
 

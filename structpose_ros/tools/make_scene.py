@@ -1,4 +1,8 @@
-"""``structpose make-scene OUT --seed N``: write a synthetic scene in the 7-Scenes layout."""
+"""``structpose make-scene OUT --seed N``: write a synthetic scene in the 7-Scenes layout.
+
+``--change objects,texture,light`` writes the same room on another day (furniture moved, a
+wall re-textured, other light) along the same camera paths: a map update's new recording.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from structpose_ros.datasets.synthetic import (
+    ROOM_CHANGES,
     SyntheticConfig,
     train_test_gap,
     write_scene,
@@ -31,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="distance of test paths from the training routes (metres)")
     parser.add_argument("--test-offset-deg", type=float, default=d.test_offset_deg,
                         help="rotation of test cameras from the training routes (degrees)")
+    parser.add_argument("--change", default="", metavar="objects,texture,light",
+                        help="the same room and camera paths on another day: "
+                             + "; ".join(f"{k}: {v}" for k, v in ROOM_CHANGES.items()))
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="rendering processes (output is identical for any number)")
     parser.add_argument("--force", action="store_true", help="write into a non-empty folder")
@@ -46,10 +54,16 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"make-scene: --test-sequences must be >= 0, got {args.test_sequences}")
     if args.out.exists() and any(args.out.iterdir()) and not args.force:
         raise SystemExit(f"make-scene: {args.out} is not empty (use --force to write into it)")
-    config = SyntheticConfig(seed=args.seed, train_frames=args.train_frames,
-                             test_frames=args.test_frames, train_sequences=args.train_sequences,
-                             test_sequences=args.test_sequences, test_offset_m=args.test_offset_m,
-                             test_offset_deg=args.test_offset_deg)
+    change = tuple(c.strip() for c in args.change.split(",") if c.strip())
+    try:
+        config = SyntheticConfig(seed=args.seed, train_frames=args.train_frames,
+                                 test_frames=args.test_frames,
+                                 train_sequences=args.train_sequences,
+                                 test_sequences=args.test_sequences,
+                                 test_offset_m=args.test_offset_m,
+                                 test_offset_deg=args.test_offset_deg, change=change)
+    except ValueError as err:
+        raise SystemExit(f"make-scene: --change: {err}") from None
     print(f"make-scene: {config}")
     start = time.perf_counter()
     plan = write_scene(args.out, config, workers=args.workers)

@@ -109,7 +109,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                                action=argparse.BooleanOptionalAction,
                                help=f"(default {f.default})")
         else:
-            metavar = "FILE" if f.name == "backbone_weights" else kind.__name__.upper()
+            metavar = "FILE" if f.name in ("backbone_weights", "init_from") else \
+                kind.__name__.upper()
             group.add_argument(_flag(f.name), dest=dest, default=None, type=kind,
                                metavar=metavar, help=f"(default {f.default!r})")
 

@@ -19,6 +19,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from structpose_ros.core.environment import resident_bytes
+
 #: Fast DDS profile for camera-size images on one machine (also shipped as
 #: ``config/fastdds_local_large_data.xml``). Fast DDS's default shared-memory segment is
 #: 512 KiB, so a 640x480 rgb8 image (900 KiB) goes over UDP in 64 KiB fragments instead,
@@ -199,14 +201,7 @@ class NodeProcess:
 
     def rss_bytes(self) -> int:
         """Resident memory of the process (Linux /proc), 0 when it has exited."""
-        try:
-            with open(f"/proc/{self.proc.pid}/status", encoding="ascii") as f:
-                for line in f:
-                    if line.startswith("VmRSS:"):
-                        return int(line.split()[1]) * 1024
-        except OSError:
-            pass
-        return 0
+        return resident_bytes(self.proc.pid)
 
     def stop(self, grace: float = 10.0) -> int:
         """SIGINT, wait ``grace`` s, then SIGKILL; returns the exit code."""

@@ -10,13 +10,16 @@ what the node would publish for it, plus the ground truth, into ``OUT.mcap``:
 ``/ground_truth/pose``                 PoseStamped, the bag's camera pose, mapped to the map
 =====================================  ===========================================
 
-Then it prints the evaluation summary.
+Then it prints the evaluation summary. CHECKPOINT may be a map set file
+(:mod:`structpose_ros.pipeline.map_set`, ``--map-hint`` as the node's ``map_hint``): each
+pose is then in the chosen map's frame, and the summary says how often each map answered.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +48,11 @@ def write_result(writer: BagWriter, result: FrameResult, config: NodeConfig,
     stamp = result.stamp_ns
     pose = result.decision.pose
     if pose is not None:
+        frame = result.map_frame or config.map_frame
         writer.write(f"{PREFIX}/{tp.POSE_OUTPUT}",
-                     pose_stamped(pose.camera_in_map, stamp, config.map_frame), stamp)
+                     pose_stamped(pose.camera_in_map, stamp, frame), stamp)
         writer.write(f"{PREFIX}/{tp.POSE_WITH_COVARIANCE_OUTPUT}", pose_with_covariance_stamped(
-            pose.base_in_map, pose.covariance, stamp, config.map_frame), stamp)
+            pose.base_in_map, pose.covariance, stamp, frame), stamp)
     if debug and result.prediction is not None:
         for name, img in debug_images(result.prediction, config.debug_max_depth).items():
             writer.write(f"{PREFIX}/debug/{name}",
@@ -73,7 +77,8 @@ def open_output(path: Path, debug: bool) -> BagWriter:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``structpose replay`` (frame and covariance options as the node's params)."""
-    parser.add_argument("checkpoint", type=Path, help="checkpoint from 'structpose train'")
+    parser.add_argument("checkpoint", type=Path,
+                        help="checkpoint from 'structpose train', or a map set file (.yaml)")
     parser.add_argument("bag", type=Path, help="input bag (image, camera_info, ground truth)")
     parser.add_argument("out", type=Path, help="output MCAP file")
     parser.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N")
@@ -88,6 +93,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-to-base", type=float, nargs=7, default=None,
                         metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
     parser.add_argument("--map-frame", default="map")
+    parser.add_argument("--map-hint", default="",
+                        help="map set: the maps that may answer, comma-separated (default all)")
     parser.add_argument("--solver", choices=("", *SOLVERS), default="",
                         help="as the node's solver (default: the checkpoint's)")
     parser.add_argument("--rectify", action="store_true",
@@ -111,6 +118,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
     """The node config equivalent of the replay options."""
     values: dict[str, Any] = {"model_path": str(args.checkpoint), "device": args.device,
                               "min_quality": args.min_quality, "map_frame": args.map_frame,
+                              "map_hint": args.map_hint,
                               "position_covariance_scale": args.position_covariance_scale,
                               "rotation_covariance_scale": args.rotation_covariance_scale,
                               "rectify": args.rectify, "solver": args.solver,
@@ -134,18 +142,31 @@ def run(args: argparse.Namespace) -> int:
     from structpose_ros.model.covariance_scale import resolve_covariance_scale
     from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.node.config import ConfigError
+    from structpose_ros.pipeline.map_set import describe_maps, open_models
+
+    def load(path: Path) -> Relocalizer:
+        return Relocalizer(path, config.device, solver=config.solver)
+
+    def scale_of(model: Relocalizer) -> tuple[Any, str]:
+        return resolve_covariance_scale(config.position_covariance_scale,
+                                        config.rotation_covariance_scale,
+                                        model.checkpoint.extra, model.solver.name)
 
     try:
         config = config_from_args(args)
+        config.require_map_options()
         frames = config.frames()
-        relocalizer = Relocalizer(config.model_path, config.device, solver=config.solver)
+        relocalizer, maps = open_models(config.model_path, config.map_frame, load,
+                                        log=lambda m: print(m, file=sys.stderr))
+        if maps is not None:
+            maps.restrict(config.map_hint)
+            maps.set_covariance_scales(lambda model: scale_of(model)[0])
+            print(f"map set {config.model_path}: {describe_maps(maps.candidates)}",
+                  file=sys.stderr)
     except (ConfigError, CheckpointError, ValueError) as err:
         print(f"structpose replay: {err}", file=sys.stderr)
         return 1
-    scale, source = resolve_covariance_scale(config.position_covariance_scale,
-                                             config.rotation_covariance_scale,
-                                             relocalizer.checkpoint.extra,
-                                             relocalizer.solver.name)
+    scale, source = scale_of(relocalizer)
     print(f"pose solver: {relocalizer.solver.describe()}; covariance scales: {source}",
           file=sys.stderr)
     debug = not args.no_debug
@@ -158,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         processor_config = config.processor_config(scale, relocalizer.camera)
-        for result in tqdm(run_frames(relocalizer, args.bag, processor_config,
+        for result in tqdm(run_frames(maps or relocalizer, args.bag, processor_config,
                                       bag_config_from_args(args), report,
                                       measured_depth=args.measured_depth),
                            desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
@@ -181,4 +202,7 @@ def run(args: argparse.Namespace) -> int:
     writer.close()
     print(f"wrote {args.out}")
     print(summarise(results, frames).table())
+    if maps is not None:
+        answered = Counter(r.map_name for r in results if r.decision.pose is not None)
+        print("published per map: " + ", ".join(f"{n} {answered[n]}" for n in maps.names))
     return 0

@@ -8,6 +8,7 @@ Examples::
     structpose train scenes/kitchen runs/ablation --profile cpu --mask-loss
     structpose train --write-profiles config/train_profiles.yaml
     structpose train scenes/kitchen runs/kitchen --profile paper --device cuda --nproc 4
+    structpose train site_day2.mcap runs/site2 --profile cpu --init-from runs/site/model.pt
 
 ``SCENE_OR_BAG`` is a 7-Scenes-layout scene folder (``--split`` sequences, default train),
 an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources`). With
@@ -15,10 +16,15 @@ an ``.mcap`` bag, or a folder of bags (see :mod:`structpose_ros.training.sources
 of training, and afterwards the pose solver and its settings are chosen on them and stored
 in model.pt (:mod:`structpose_ros.evaluation.solver_sweep`), then the calibrated confidence
 is fitted on them and on novel views of the training frames
-(:mod:`structpose_ros.evaluation.confidence`).
+(:mod:`structpose_ros.evaluation.confidence`), and on a CPU with AVX2 the int8 network is
+calibrated and checked against float32 on them (:mod:`structpose_ros.evaluation.quantisation`,
+as ``structpose quantize`` does), so that ``precision: auto`` may take it.
 Configuration: ``--profile`` (paper, cpu, demo), then ``--config FILE.yaml``, then one flag
 per field (``structpose train --help`` lists them with their defaults). Under torchrun (or
 with ``--nproc``) every rank runs this command; see :mod:`structpose_ros.training.distributed`.
+``--init-from MODEL`` updates an existing map on a new recording in the same map frame (its
+weights and scene statistics start both stages) and then checks the old map's near-path
+validation blocks for forgetting.
 """
 
 from __future__ import annotations
@@ -59,6 +65,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dist-timeout-s", type=float, default=DEFAULT_TIMEOUT_S,
                         help="data-parallel: seconds a rank waits for the others before the "
                              "job fails (default %(default)s)")
+    parser.add_argument("--old-source", type=Path, default=None, metavar="SCENE_OR_BAG",
+                        help="with --init-from: the old map's recording, whose near-path "
+                             "validation blocks check the update for forgetting (default: the "
+                             "source the old model.pt names)")
     add_source_arguments(parser, "train")
     add_config_arguments(parser)
 
@@ -101,6 +111,85 @@ def _fit_confidence(args: argparse.Namespace, model: Path, device: object) -> No
         return
     print("\n".join(lines))
     print(f"stored in {model}: quality is now that probability")
+
+
+def _calibrate_int8(args: argparse.Namespace, model: Path) -> None:
+    """Calibrate and check int8 on training frames and the held-out blocks; store it."""
+    from dataclasses import replace
+
+    from structpose_ros.evaluation.quantisation import (
+        describe,
+        interleave,
+        quantise,
+        spread_frames,
+    )
+    from structpose_ros.model.checkpoint import load_checkpoint, update_extra
+    from structpose_ros.model.precision import INT8_FLAG, cpu_flags
+    from structpose_ros.model.quantize import CALIBRATION_FRAMES, CHECKPOINT_KEY
+    from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.training.sources import FrameSource
+
+    if INT8_FLAG not in cpu_flags():
+        print(f"int8 not calibrated: this CPU has no {INT8_FLAG} ('structpose quantize' on the "
+              "robot's computer does it)")
+        return
+    config = replace(source_config_from_args(args), depth="ignore")
+    try:
+        f32 = Relocalizer(load_checkpoint(model), "cpu", channels_last=False,
+                          log=lambda _m: None)
+        train, search = interleave(spread_frames(FrameSource(
+            args.source, replace(config, holdout="exclude")), 2 * CALIBRATION_FRAMES),
+            CALIBRATION_FRAMES, CALIBRATION_FRAMES)
+        held = spread_frames(FrameSource(args.source, replace(config, holdout="only")), 100)
+        calibration, kept = quantise(f32, train, held, search)
+    except ValueError as err:
+        print(f"structpose train: warning: int8 was not calibrated ({err}); 'structpose "
+              f"quantize {model} SOURCE' does it", file=sys.stderr)
+        return
+    print(describe(calibration, kept, str(args.source)))
+    update_extra(model, {CHECKPOINT_KEY: calibration})
+    print(f"stored in {model}: extra.{CHECKPOINT_KEY}")
+
+
+def _check_forgetting(args: argparse.Namespace, old: Path, new: Path, device: object) -> None:
+    """A map update: the old and the updated map on the old map's near-path validation blocks.
+
+    The old map's recording is ``--old-source``, else the source its checkpoint names. The
+    medians go into the updated model.pt (``extra.map_update``).
+    """
+    from dataclasses import replace
+
+    from structpose_ros.evaluation.estimators import StructposeEstimator
+    from structpose_ros.evaluation.evaluate import evaluate
+    from structpose_ros.model.checkpoint import load_checkpoint, update_extra
+    from structpose_ros.training.sources import FrameSource
+
+    summary = load_checkpoint(old).extra.get("training_summary", {})
+    recorded = (summary.get("provenance") or {}).get("source", "") \
+        if isinstance(summary, dict) else ""
+    source = args.old_source or (Path(recorded) if recorded else None)
+    if source is None:
+        print(f"structpose train: warning: {old} names no recording; forgetting not checked "
+              "(--old-source gives it)", file=sys.stderr)
+        return
+    try:
+        held = FrameSource(source, replace(source_config_from_args(args), holdout="only",
+                                           depth="ignore"))
+        before, after = (evaluate(StructposeEstimator(m, str(device)), held,
+                                  progress=False).summary for m in (old, new))
+    except ValueError as err:   # SourceError, DatasetError, BagError: all ValueErrors
+        print(f"structpose train: warning: forgetting not checked on {source} ({err})",
+              file=sys.stderr)
+        return
+    change = after["median_position_m"] / max(before["median_position_m"], 1e-9) - 1.0
+    print(f"the old map's near-path validation blocks ({before['frames']} frames of {source}):"
+          f" median {before['median_position_m']:.3f} m / {before['median_rotation_deg']:.2f} "
+          f"deg before the update, {after['median_position_m']:.3f} m / "
+          f"{after['median_rotation_deg']:.2f} deg after ({change:+.1%} position)")
+    update_extra(new, {"map_update": {
+        "from": str(old), "old_source": str(source), "frames": before["frames"],
+        "before": [before["median_position_m"], before["median_rotation_deg"]],
+        "after": [after["median_position_m"], after["median_rotation_deg"]]}})
 
 
 def _without_nproc(argv: list[str]) -> list[str]:
@@ -199,6 +288,9 @@ def _train(args: argparse.Namespace, world: World) -> int:
         if args.holdout == "exclude" and world.main:
             _select_solver(args, result.model_path, device)
             _fit_confidence(args, result.model_path, device)
+            _calibrate_int8(args, result.model_path)
+        if config.init_from and world.main:
+            _check_forgetting(args, Path(config.init_from), result.model_path, device)
     except (tc.ConfigError, SourceError, DatasetError, BagError, TrainingError,
             CheckpointError, ValueError, distributed.DistributedError) as err:
         where = f" ({world.describe()})" if world.active else ""

@@ -104,6 +104,12 @@ class TrainConfig:
     jitter_brightness: float = 0.0
     jitter_contrast: float = 0.0
     jitter_saturation: float = 0.0
+    #: Another white balance: red and blue gains drawn uniformly from [1 - x, 1 + x] (0
+    #: disables; ``evaluate --photometric``'s warm and cool light).
+    jitter_white_balance: float = 0.0
+    #: Another tone curve: I' = I^g, g drawn log-uniformly from [1 / (1 + x), 1 + x] (0
+    #: disables).
+    jitter_gamma: float = 0.0
     #: Largest image shift in input pixels, a multiple of 8 (0 disables); the principal point
     #: moves with the image so every target stays exact.
     shift_max_px: int = 0
@@ -141,6 +147,10 @@ class TrainConfig:
     cache_frames: bool = True
     #: Local torchvision ResNet-34 state dict (e.g. ImageNet) for the trunk; "" = random init.
     backbone_weights: str = ""
+    #: A map update: a structpose checkpoint (model.pt) whose weights and scene statistics
+    #: start training, so that the model stays in that map's frame; its network config must
+    #: be this one's. "" = train from scratch.
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         for name, kind in SECTIONS.items():
@@ -172,7 +182,8 @@ class TrainConfig:
                         "stage1_time_budget_s", "stage2_time_budget_s", "weight_decay",
                         "grad_clip_norm", "cosine_floor",
                         "jitter_brightness", "jitter_contrast", "jitter_saturation",
-                        "shift_max_px", "keep_checkpoints", "rotate_max_deg")
+                        "jitter_white_balance", "jitter_gamma", "shift_max_px",
+                        "keep_checkpoints", "rotate_max_deg")
         try:
             self.view_distribution()
         except ValueError as err:
@@ -188,7 +199,8 @@ class TrainConfig:
             raise ConfigError(f"TrainConfig.rotate_probability must be in [0, 1] and "
                               f"rotate_max_deg at most 45, got {self.rotate_probability} and "
                               f"{self.rotate_max_deg}")
-        for name in ("jitter_brightness", "jitter_contrast", "jitter_saturation"):
+        for name in ("jitter_brightness", "jitter_contrast", "jitter_saturation",
+                     "jitter_white_balance"):
             if getattr(self, name) >= 1:
                 raise ConfigError(f"TrainConfig.{name} must be < 1, got {getattr(self, name)}")
 

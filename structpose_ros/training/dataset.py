@@ -9,13 +9,14 @@ never interpolated across invalid pixels.
 
 :class:`GeometryDataset` turns a prepared frame into tensors for one epoch. Augmentation
 (training only, deterministic for (seed, stage, epoch, frame)): photometric jitter
-(brightness, contrast, saturation) and a shift of the image by multiples of 8 px with the
-principal point moved by the same amount. Because the shift is a whole number of output
-cells, every target moves with the image and stays exact; cells shifted in from outside the
-image are marked ``inside = False`` and never trained on. With ``rotate_max_deg`` (stage 1),
-a share ``rotate_probability`` of the samples is instead the view of the camera turned about
-its centre (:mod:`structpose_ros.training.augment`), its targets recomputed from the
-full-resolution depth that :class:`TrainingData` then keeps (``keep_depth``). With
+(brightness, contrast, saturation; optionally white balance and tone curve) and a shift of
+the image by multiples of 8 px with the principal point moved by the same amount. Because
+the shift is a whole number of output cells, every target moves with the image and stays
+exact; cells shifted in from outside the image are marked ``inside = False`` and never
+trained on. With ``rotate_max_deg`` (stage 1), a share ``rotate_probability`` of the samples
+is instead the view of the camera turned about its centre
+(:mod:`structpose_ros.training.augment`), its targets recomputed from the full-resolution
+depth that :class:`TrainingData` then keeps (``keep_depth``). With
 ``novel_view_probability`` (stage 1) or ``novel_view_probability_stage2``, a share of the
 samples is the view of a virtual camera displaced from the frame
 (:mod:`structpose_ros.training.novel_views`), synthesized from the kept depth and colour.
@@ -204,22 +205,33 @@ class TrainingData:
 
 
 def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, brightness: float,
-                  contrast: float, saturation: float) -> np.ndarray:
+                  contrast: float, saturation: float, white_balance: float = 0.0,
+                  gamma: float = 0.0) -> np.ndarray:
     """(H, W, 3) float32 image in [0, 1] with random brightness, contrast and saturation.
 
-    Each factor is drawn uniformly from [1 - x, 1 + x]; the three are always drawn (in this
-    order) so that the random stream does not depend on which are enabled.
+    Then, when enabled, white balance (red and blue gains) and tone curve (a power). Each of
+    the first three factors is drawn uniformly from [1 - x, 1 + x] and they are always drawn
+    (in this order) so that the random stream does not depend on which are enabled; the
+    white balance's two gains (same rule) and the power (log-uniform in [1 / (1 + x),
+    1 + x]) are drawn only when enabled, so that turning them on changes nothing else of a
+    run that had them off.
     """
     b, c, s = (rng.uniform(1 - x, 1 + x) for x in (brightness, contrast, saturation))
     img = rgb.astype(np.float32) / 255.0
-    if brightness == contrast == saturation == 0:
+    if brightness == contrast == saturation == white_balance == gamma == 0:
         return img
     img = img * np.float32(b)
     mean = float((img @ _LUMA).mean())
     img = (img - mean) * np.float32(c) + np.float32(mean)
     gray = (img @ _LUMA)[..., None]
     img = (img - gray) * np.float32(s) + gray
-    return np.clip(img, 0.0, 1.0)
+    if white_balance:
+        red, blue = rng.uniform(1 - white_balance, 1 + white_balance, 2)
+        img = img * np.array([red, 1.0, blue], np.float32)
+    img = np.clip(img, 0.0, 1.0)
+    if gamma:
+        img = img ** np.float32(np.exp(rng.uniform(-1.0, 1.0) * np.log1p(gamma)))
+    return img
 
 
 class GeometryDataset(torch.utils.data.Dataset):
@@ -284,7 +296,8 @@ class GeometryDataset(torch.utils.data.Dataset):
         rgb = frame.rgb if novel is None else novel.rgb
         if self.augment:
             img = jitter_colour(rgb, rng, cfg.jitter_brightness, cfg.jitter_contrast,
-                                cfg.jitter_saturation)
+                                cfg.jitter_saturation, cfg.jitter_white_balance,
+                                cfg.jitter_gamma)
         else:
             img = rgb.astype(np.float32) / 255.0
         if novel is not None:

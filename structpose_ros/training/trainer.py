@@ -40,7 +40,7 @@ from tqdm import tqdm
 
 from structpose_ros.core.camera import CameraModel
 from structpose_ros.core.geometry import rotation_error_deg
-from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from structpose_ros.model.network import (
     NetworkOutput,
     StructPoseNet,
@@ -257,15 +257,39 @@ class Trainer:
 
     # ----------------------------------------------------------------------------- setup
     def build_network(self) -> StructPoseNet:
-        """The seeded, initialised network with the data's scene statistics."""
+        """The seeded, initialised network with the data's scene statistics.
+
+        With ``init_from``: the network and scene statistics of that existing map.
+        """
         cfg = self.config
         torch.manual_seed(cfg.seed)
+        if cfg.init_from:
+            return self._network_of_map(cfg.init_from).to(self.device)
         net = StructPoseNet(cfg.model)
         if cfg.backbone_weights:
             load_backbone_weights(net, cfg.backbone_weights)
             self.log(f"backbone initialised from {cfg.backbone_weights}")
         net.set_scene_statistics(list(self.data.stats.scene_mean), self.data.stats.mean_depth)
         return net.to(self.device)
+
+    def _network_of_map(self, path: str) -> StructPoseNet:
+        """The network of the checkpoint ``path`` (TrainingError where it does not fit)."""
+        try:
+            ckpt = load_checkpoint(path)
+        except CheckpointError as err:
+            raise TrainingError(f"init_from: {err}") from None
+        if ckpt.model_config != self.config.model:
+            old, new = ckpt.model_config.to_dict(), self.config.model.to_dict()
+            diff = [f"{k} {old.get(k)!r} there, {new.get(k)!r} here" for k in new
+                    if old.get(k) != new.get(k)]
+            raise TrainingError(f"init_from {path}: its network differs from this config's "
+                                f"({'; '.join(diff[:3])}): train with the map's settings")
+        self.log(f"weights and scene statistics from {path} (scene mean "
+                 f"{[round(v, 3) for v in ckpt.scene_mean]} m, mean depth "
+                 f"{ckpt.mean_depth:.3f} m; this recording's: "
+                 f"{[round(v, 3) for v in self.data.stats.scene_mean]} m, "
+                 f"{self.data.stats.mean_depth:.3f} m)")
+        return ckpt.build_network()
 
     def optimizer(self, net: StructPoseNet, stage: int) -> torch.optim.Adam:
         """Adam for a stage: one group (stage 1) or weighting CNN + the rest (stage 2)."""
