@@ -61,6 +61,26 @@ def test_bench_latency_prints_the_cpu_flags_and_a_row_per_precision():
         assert "int8 (one graph)" in res.stdout
 
 
+def test_bench_latency_splits_a_trained_models_predict_and_judges_the_20_ms_claim(tmp_path):
+    from conftest import make_checkpoint
+    from tiny_scene import write_tiny_scene
+
+    scene = write_tiny_scene(tmp_path / "room", test_frames=3)
+    ckpt = make_checkpoint(tmp_path / "tiny.pt", 64, 48)
+    res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "bench", "latency",
+                          "--sizes", "64x48", "--repeats", "1", "--warmup", "0",
+                          "--precisions", "float32", "--checkpoint", str(ckpt), "--scene",
+                          str(scene), "--frames", "3"],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert res.returncode == 0, res.stdout + res.stderr
+    line = next(x for x in res.stdout.splitlines() if "float32 predict, median ms:" in x)
+    parts = dict(p.rsplit(" ", 1) for p in line.split(": ", 1)[1].split(", "))
+    assert set(parts) == {"resize", "network", "solver", "confidence", "rest", "total"}
+    assert all(float(v) >= 0 for k, v in parts.items() if k != "rest")
+    assert "predict <= 20 ms at 64x48 from 160x120 images: fastest float32" in res.stdout
+    assert "[PASS]" in res.stdout or "[FAIL]" in res.stdout
+
+
 def test_auto_takes_int8_only_on_avx2_with_a_checked_calibration():
     assert resolve_precision("auto", CPU, {"avx2"}, int8_checked=True)[0] == "int8"
     precision, why = resolve_precision("auto", CPU, {"avx2"}, int8_checked=False)

@@ -11,7 +11,9 @@ machine. The CPU's model and ISA flags are printed first.
 With ``--checkpoint`` (and ``--scene``, a scene folder with a test split) it also runs the
 trained model at its own input size on up to ``--frames`` test frames in each precision and
 prints the pose agreement with float32 (median and max position / rotation difference) and
-the change in median error. A map set file for ``--checkpoint``
+the change in median error, where each precision's predict time goes (resize, network,
+solver, confidence figures, the rest), and the claim that the fastest predicts in at most
+:data:`PREDICT_TARGET_MS` (PASS/FAIL). A map set file for ``--checkpoint``
 (:mod:`structpose_ros.pipeline.map_set`) gives instead the cost of its maps: the median
 predict time on those frames with the first 1, 2, ... maps answering, and the resident
 memory each map adds as it loads.
@@ -24,14 +26,20 @@ import os
 import statistics
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import torch
 
     from structpose_ros.model.network import StructPoseNet
+    from structpose_ros.model.relocalizer import Relocalizer
 
 STAGES = ("encoder", "decoder", "heads", "weighting", "kabsch", "total")
+#: The predict time the 160x120 model should reach on a 640x480 image (issue 21).
+PREDICT_TARGET_MS = 20.0
+#: Where ``Relocalizer.predict``'s time goes: stage -> (owner, attribute) timed.
+PREDICT_STAGES = {"resize": ("model", "prepare"), "network": ("model", "network_outputs"),
+                  "solver": ("module", "align"), "confidence": ("module", "confidence_features")}
 SIZES = ((640, 480), (320, 240), (160, 120))
 
 
@@ -254,6 +262,7 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
     source = FrameSource(args.scene, SourceConfig(split="test", max_frames=args.frames))
     frames = [source.get(i) for i in range(len(source))]
     results: dict[str, tuple[list[np.ndarray], float]] = {}
+    stages: dict[str, dict[str, float]] = {}
     lines_skipped: list[str] = []
     for p in ["float32", *precisions]:
         try:
@@ -264,6 +273,7 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
         t0 = time.perf_counter()
         poses = [reloc.predict(f.rgb, f.K).pose_cam_to_world for f in frames]
         results[p] = (poses, (time.perf_counter() - t0) / len(frames) * 1e3)
+        stages[p] = predict_stages(reloc, frames)
     gt = np.stack([np.asarray(f.pose_cam_to_world) for f in frames])
     ref = np.stack(results["float32"][0])
     ref_err = pose_errors(ref, gt)
@@ -282,4 +292,58 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
             f"{a.median_rotation_error_change * 100:+.1f} %)"
             + (f"; {a.unposed_frames} frame(s) unposed in one of them" if a.unposed_frames
                else ""))
+    h, w = frames[0].rgb.shape[:2]
+    for p, row in stages.items():
+        lines.append(f"  {p} predict, median ms: " + ", ".join(f"{k} {v:.1f}"
+                                                             for k, v in row.items()))
+    fastest = min(results, key=lambda p: results[p][1])
+    ms = results[fastest][1]
+    size = "x".join(str(v) for v in Relocalizer(args.checkpoint, "cpu",
+                                               log=lambda _m: None).input_size)
+    lines.append(f"  [{'PASS' if ms <= PREDICT_TARGET_MS else 'FAIL'}] predict <= "
+                 f"{PREDICT_TARGET_MS:g} ms at {size} from {w}x{h} images: fastest {fastest} "
+                 f"{ms:.1f} ms ({ms / PREDICT_TARGET_MS:.2f}x the target)")
     return "\n".join(lines + lines_skipped)
+
+
+def predict_stages(model: Relocalizer, frames: list) -> dict[str, float]:
+    """Median milliseconds of each of :data:`PREDICT_STAGES` in ``model.predict``.
+
+    Over ``frames``; the network without the resize, then the rest and the total.
+    """
+    from structpose_ros.model import relocalizer as module
+
+    spent: dict[str, float] = {}
+    originals = {k: getattr(model if owner == "model" else module, name)
+                 for k, (owner, name) in PREDICT_STAGES.items()}
+
+    def timed(stage: str, fn: Any) -> Any:
+        def run(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[stage] = spent.get(stage, 0.0) + time.perf_counter() - t0
+        return run
+
+    per_frame: list[dict[str, float]] = []
+    for k, (owner, name) in PREDICT_STAGES.items():
+        setattr(model if owner == "model" else module, name, timed(k, originals[k]))
+    try:
+        for f in frames:
+            spent.clear()
+            t0 = time.perf_counter()
+            model.predict(f.rgb, f.K)
+            total = time.perf_counter() - t0
+            row = {k: spent.get(k, 0.0) for k in PREDICT_STAGES}
+            row["network"] -= row["resize"]   # prepare runs inside network_outputs
+            row["rest"] = total - sum(row.values())
+            row["total"] = total
+            per_frame.append(row)
+    finally:
+        for k, (owner, name) in PREDICT_STAGES.items():
+            if owner == "model":
+                delattr(model, name)
+            else:
+                setattr(module, name, originals[k])
+    return {k: statistics.median(r[k] for r in per_frame) * 1e3 for k in per_frame[0]}
