@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import MAP_SITE_OFFSET, make_map_site
+from conftest import MAP_SITE_OFFSET, make_checkpoint, make_map_site
 
 from structpose_ros.core.robot_frames import transform_from_list
 from structpose_ros.model.relocalizer import Relocalizer
@@ -127,6 +127,13 @@ def test_replay_with_a_map_set_writes_each_pose_in_the_chosen_maps_frame(site, t
     np.testing.assert_allclose(pose_matrix(poses[1].pose), transform_from_list(MAP_SITE_OFFSET)
                                @ sure.predict(np.roll(RGB, 9, axis=1), K).pose_cam_to_world,
                                atol=1e-6)
+    res = subprocess.run(command + ["--expect-map", "sure"], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    truth = [m.message for m in iter_messages(out) if m.topic == "/ground_truth/pose"]
+    assert [t.header.frame_id for t in truth] == ["map_floor2"] * 3
+    np.testing.assert_allclose(pose_matrix(truth[1].pose), transform_from_list(MAP_SITE_OFFSET)
+                               @ make_pose(np.eye(3), [0.1, 0.0, 1.0]), atol=1e-9)
     res = subprocess.run(command + ["--map-hint", "unsure"], cwd=REPO, capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 0 and "published per map: unsure 3, sure 0" in res.stdout
@@ -153,12 +160,21 @@ def test_evaluate_with_a_map_set_counts_the_right_map_and_its_errors(site, tmp_p
                  "--out", str(tmp_path / "right"), *common]) == 0
     assert "the expected map 'sure' answered 100.0 %" in capsys.readouterr().out
     assert main(["evaluate", str(site / "site.yaml"), str(scene), "--expect-map", "unsure",
-                 "--out", str(tmp_path / "wrong"), *common]) == 0
-    alone, right, wrong = (json.loads((tmp_path / d / "summary.json").read_text())
-                           for d in ("alone", "right", "wrong"))
-    assert right["map_choice"] == {"answers": {"sure": 3}, "expected": "sure", "right_share": 1.0}
+                 "--out", str(tmp_path / "other_frame"), *common]) == 0
+    shared = tmp_path / "shared.yaml"   # both maps in one frame, sure's scene moved in it
+    shared.write_text(f"maps:\n  - {{name: unsure, model: {site}/unsure.pt}}\n  - {{name: "
+                      f"sure, model: {site}/sure.pt, scene_to_map: {MAP_SITE_OFFSET}}}\n")
+    assert main(["evaluate", str(shared), str(scene), "--expect-map", "unsure", "--out",
+                 str(tmp_path / "wrong"), *common]) == 0
+    alone, right, other, wrong = (json.loads((tmp_path / d / "summary.json").read_text())
+                                  for d in ("alone", "right", "other_frame", "wrong"))
+    assert right["map_choice"] == {"answers": {"sure": 3}, "unposed": 0, "expected": "sure",
+                                   "right_share": 1.0}
     assert right["median_position_m"] == pytest.approx(alone["median_position_m"], abs=1e-6)
-    assert wrong["map_choice"]["right_share"] == 0.0
+    # a pose in another map's frame is no pose of the expected map's
+    assert other["map_choice"] == {"answers": {}, "unposed": 3, "expected": "unsure",
+                                   "right_share": 0.0}
+    assert wrong["map_choice"]["answers"] == {"sure": 3}
 
     def positions(run):
         with open(tmp_path / run / "frames.csv") as f:
@@ -189,3 +205,13 @@ def test_bench_latency_prices_each_further_map_of_a_set(site, tmp_path):
     assert "2 maps on 3 test frames" in res.stdout
     assert "1 map(s) answering: predict" in res.stdout and "(1.00x one map)" in res.stdout
     assert "2 map(s) answering" in res.stdout and "map 'sure' added" in res.stdout
+
+
+def test_maps_of_another_camera_or_confidence_kind_are_named_at_load(site, tmp_path):
+    make_checkpoint(tmp_path / "small.pt", 64, 48)
+    path = tmp_path / "site.yaml"
+    path.write_text(f"maps:\n  - {{name: sure, model: {site}/sure.pt}}\n"
+                    f"  - {{name: small, model: {tmp_path}/small.pt}}\n")
+    logged = []
+    MapSet(path, "map", _load, log=logged.append)
+    assert len(logged) == 1 and "map 'small' was trained at (64, 48)" in logged[0]

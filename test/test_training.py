@@ -668,6 +668,8 @@ def test_a_map_update_starts_from_the_old_map_keeps_its_frame_and_checks_forgett
     assert "the old map's near-path validation blocks (2 frames of" in text
     new = load_checkpoint(tmp_path / "new" / "model.pt")
     assert new.scene_mean == old.scene_mean and new.mean_depth == old.mean_depth
+    trained_on = new.extra["training_summary"]["scene_statistics"]   # targets centred on it
+    assert tuple(trained_on["scene_mean"]) == old.scene_mean
     update = new.extra["map_update"]
     assert update["old_source"] == str(old_room) and update["frames"] == 2
     assert not torch.equal(new.state_dict["weight_net.0.weight"],

@@ -225,13 +225,14 @@ def map_set_table(args: LatencyOptions) -> str:
 
     def load(path: Path) -> Relocalizer:
         before = resident_bytes()
-        model = Relocalizer(path, args.device, log=lambda _m: None)
+        model = Relocalizer(path, args.device, log=lambda _m: None, precision="float32")
         added.append((resident_bytes() - before) / 2**20)
         return model
 
-    maps = MapSet(args.checkpoint, "map", load, log=lambda _m: None)
+    broken: list[str] = []
+    maps = MapSet(args.checkpoint, "map", load, log=broken.append)
     lines = [f"{args.checkpoint}: {len(maps.maps)} maps on {len(frames)} test frames of "
-             f"{args.scene}:"]
+             f"{args.scene} (float32):", *(f"  {b}" for b in broken)]
     one = float("nan")
     for k in range(1, len(maps.maps) + 1):
         maps.restrict(",".join(maps.names[:k]))

@@ -45,7 +45,8 @@ from structpose_ros.datasets.sevenscenes import (
 INVALID_DEPTH_MM = 65535
 #: What :func:`change_room` can change -> what it does.
 ROOM_CHANGES = {
-    "objects": "two pieces of floor furniture moved 0.4-0.8 m across the floor",
+    "objects": "up to two pieces of floor furniture moved 0.4-0.8 m across the floor (where "
+               "they find free floor)",
     "texture": "one wall without a window or screen re-textured (repainted, new posters)",
     "light": "the ceiling lamp moved and 1.5x as strong, the window's light from another "
              "direction, 0.7x the ambient light",

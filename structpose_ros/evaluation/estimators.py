@@ -67,16 +67,18 @@ class StructposeEstimator:
 
     ``uniform_weights`` runs the no-weighting ablation (all weights 1); ``solver`` as for
     :class:`Relocalizer` (default: the checkpoint's); ``measured_depth``: RGB-D, the frame's
-    measured depth replaces the predicted one where valid (``Relocalizer.predict``).
+    measured depth replaces the predicted one where valid (``Relocalizer.predict``);
+    ``precision`` as for :class:`Relocalizer` (``auto``: what the node would run).
     ``covariance_scale``: the factors the node would publish the covariance with (the
     checkpoint's, else the built-in default); None for the ablation, which has no covariance.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, device: str = "cpu",
                  uniform_weights: bool = False, name: str | None = None,
-                 solver: SolverConfig | str | None = None, measured_depth: bool = False
-                 ) -> None:
-        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None, solver=solver)
+                 solver: SolverConfig | str | None = None, measured_depth: bool = False,
+                 precision: str = "auto") -> None:
+        self.reloc = Relocalizer(checkpoint, device=device, log=lambda _m: None, solver=solver,
+                                 precision=precision)
         self.uniform_weights = uniform_weights
         self.measured_depth = measured_depth
         self.name = name or ("structpose (uniform weights)" if uniform_weights else
@@ -103,18 +105,17 @@ class MapSetEstimator:
     The frames' ground truth is in the scene frame of the map ``expected`` (the map of the
     area they were recorded in; "" = a map whose scene_to_map is the identity). Every pose,
     whichever map answered, is moved from the maps' shared frame into that scene frame, so a
-    wrong choice counts with its real error. ``map_name`` of the estimate's prediction names
-    the map that answered.
+    wrong choice counts with its real error; a pose in another frame_id than the expected
+    map's counts as no pose. ``map_name`` of the estimate's prediction names the map that
+    answered.
     """
 
     def __init__(self, maps: MapSet, expected: str = "", measured_depth: bool = False) -> None:
         self.maps = maps
         self.expected = expected
-        if expected and expected not in maps.names:
-            raise ValueError(f"expected map {expected!r} is no map of {maps.path}; maps: "
-                             f"{', '.join(maps.names)}")
-        offset = next((m.spec.scene_to_map for m in maps.maps if m.name == expected), np.eye(4))
-        self._to_scene = np.linalg.inv(offset)
+        spec = maps.map(expected).spec if expected else None   # MapSetError if none
+        self._to_scene = np.linalg.inv(spec.scene_to_map) if spec else np.eye(4)
+        self._frame = spec.frame_id if spec else ""
         self.measured_depth = measured_depth
         self.name = f"structpose map set ({', '.join(m.name for m in maps.candidates)})"
         self.input_size = maps.first.input_size
@@ -127,6 +128,8 @@ class MapSetEstimator:
         from dataclasses import replace
 
         pred = self.maps.predict(rgb, K, depth=depth_m if self.measured_depth else None)
+        if self._frame and pred.frame_id != self._frame:   # a pose in another frame: wrong
+            pred = replace(pred, ok=False, pose_cam_to_world=np.full((4, 4), np.nan))
         T = self._to_scene
         pred = replace(pred, pose_cam_to_world=T @ pred.pose_cam_to_world,
                        scene_coords=(pred.scene_coords @ T[:3, :3].T + T[:3, 3]).astype(

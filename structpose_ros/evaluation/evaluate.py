@@ -322,9 +322,13 @@ def summarise(result: EvaluationResult, depth_acc: mt.DepthAccumulator | None = 
 
 
 def map_choice(rows: list[dict[str, Any]], expected: str) -> dict[str, Any]:
-    """How often each map answered and, with the ``expected`` map, the share it did."""
-    answers = Counter(str(r["map"]) for r in rows)
-    out: dict[str, Any] = {"answers": dict(answers), "expected": expected}
+    """How often each map answered with a pose; with ``expected``, the share of frames it did.
+
+    A frame no map posed is no answer (counted as ``unposed``).
+    """
+    answers = Counter(str(r["map"]) for r in rows if r["ok"])
+    out: dict[str, Any] = {"answers": dict(answers), "unposed": sum(not r["ok"] for r in rows),
+                           "expected": expected}
     if expected:
         out["right_share"] = answers[expected] / len(rows)
     return out
@@ -426,7 +430,7 @@ def format_summary(s: dict[str, Any]) -> str:
     mc = s.get("map_choice")
     if mc:
         lines.append("  maps answering      " + ", ".join(
-            f"{n} {c}" for n, c in mc["answers"].items())
+            f"{n} {c}" for n, c in mc["answers"].items()) + f", unposed {mc['unposed']}"
             + (f"; the expected map {mc['expected']!r} answered {100 * mc['right_share']:.1f} %"
                if mc["expected"] else ""))
     pub = s.get("published")

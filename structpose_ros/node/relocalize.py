@@ -187,7 +187,9 @@ class Relocalization:
             f"{self.relocalizer.device} in {self.relocalizer.precision}; images from "
             f"{topics['image']}, camera info from {topics['camera_info']} ({config.qos})"
             + (f", depth from {topics['depth']}" if "depth" in topics else "")
-            + f"; poses on {self.outputs.pose.topic_name} in frame {config.map_frame!r}; "
+            + f"; poses on {self.outputs.pose.topic_name} in frame "
+            + (f"{config.map_frame!r}" if self.maps is None else
+               f"of the answering map ({describe_maps(self.maps.maps)})") + "; "
             f"initial poses on {self.outputs.initial_pose.topic_name} via "
             f"{self.trigger.name}; gate {config.gate}; covariance scales {self.cov_source}")
 
@@ -224,12 +226,14 @@ class Relocalization:
             processor_config = self._processor_config(config)
         except (ConfigError, MapSetError) as err:
             return SetParametersResult(successful=False, reason=str(err))
-        if self.maps is not None and config.map_hint != self.config.map_hint:
-            self.maps.restrict(config.map_hint)
-            self.log.info(f"map hint {config.map_hint!r}: maps "
-                          f"{describe_maps(self.maps.candidates)} answer")
+        previous_hint = self.config.map_hint
         self.config = self.intake.config = config
         self.processor.config = processor_config
+        if self.maps is not None and config.map_hint != previous_hint:
+            self.maps.restrict(config.map_hint)
+            self.processor.restart_gate()   # poses of other maps are not compared
+            self.log.info(f"map hint {config.map_hint!r}: maps "
+                          f"{describe_maps(self.maps.candidates)} answer")
         self.throttle.period = config.log_throttle
         return SetParametersResult(successful=True)
 

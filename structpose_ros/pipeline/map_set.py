@@ -158,6 +158,29 @@ class MapSet:
             raise MapSetError(f"map set {self.path}: no map could be loaded ("
                               + "; ".join(self.broken.values()) + ")")
         self.candidates: list[LoadedMap] = list(self.maps)
+        for warning in self.mismatches():
+            log(f"map set {self.path}: {warning}")
+
+    def mismatches(self) -> list[str]:
+        """What makes the maps' answers hard to compare, one line each.
+
+        Another training camera or input size than the first map's (only the first map's
+        camera is checked against the live one), or a calibrated confidence in some maps and
+        the raw quality figure in others.
+        """
+        first = self.maps[0]
+        out = [f"map {m.name!r} was trained at {m.relocalizer.input_size} with another camera "
+               f"than map {first.name!r} ({first.relocalizer.input_size}): the live camera is "
+               "checked against the first map's only"
+               for m in self.maps[1:]
+               if m.relocalizer.input_size != first.relocalizer.input_size
+               or not np.allclose(m.relocalizer.camera.K, first.relocalizer.camera.K,
+                                  rtol=0.02)]
+        calibrated = [m.name for m in self.maps if m.relocalizer.confidence is not None]
+        if calibrated and len(calibrated) < len(self.maps):
+            out.append(f"maps {', '.join(calibrated)} give a calibrated probability, the others "
+                       "the raw quality figure: their qualities are compared as they are")
+        return out
 
     @property
     def names(self) -> list[str]:
@@ -169,6 +192,17 @@ class MapSet:
         """The first loaded map's model (its device, precision and camera stand for all)."""
         return self.maps[0].relocalizer
 
+    def map(self, name: str) -> LoadedMap:
+        """The loaded map called ``name``; MapSetError naming the maps there are."""
+        for m in self.maps:
+            if m.name == name:
+                return m
+        raise MapSetError(f"map {self._unknown(name)}")
+
+    def _unknown(self, name: str) -> str:
+        why = " (it did not load)" if name in self.broken else ""
+        return f"{name!r} is no map of {self.path}{why}; maps: {', '.join(self.names)}"
+
     def candidate_names(self, hint: str) -> list[str]:
         """The maps a hint (comma-separated names; "" = all) allows.
 
@@ -177,9 +211,7 @@ class MapSet:
         names = [n.strip() for n in hint.split(",") if n.strip()]
         for n in names:
             if n not in self.names:
-                why = " (it did not load)" if n in self.broken else ""
-                raise MapSetError(f"map hint {n!r} is no map of {self.path}{why}; maps: "
-                                  f"{', '.join(self.names)}")
+                raise MapSetError(f"map hint {self._unknown(n)}")
         return names or self.names
 
     def restrict(self, hint: str) -> None:

@@ -173,6 +173,10 @@ class FrameProcessor:
         self._contract_key: tuple[Any, ...] | None = None
         self._gate_frame = ""
 
+    def restart_gate(self) -> None:
+        """Forget the poses the consistency gate has seen (the maps that answer changed)."""
+        self.gate = ConsistencyGate(self.config.gate)
+
     def admit(self, image: ImageLike | CompressedImageLike, info: CameraInfoLike
               ) -> Admitted:
         """The frame's calibration, or FrameRejected: step 1 of the module docstring.
@@ -239,7 +243,8 @@ class FrameProcessor:
         gated = None
         if decision.pose is not None:
             if map_frame != self._gate_frame:
-                self.gate, self._gate_frame = ConsistencyGate(cfg.gate), map_frame
+                self.restart_gate()
+                self._gate_frame = map_frame
             passed, reason = self.gate.check(decision.pose.base_in_map, odom)
             if not passed:
                 gated = decision.pose

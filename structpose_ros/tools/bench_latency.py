@@ -51,12 +51,10 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint and not args.scene:
         print("structpose bench latency: --checkpoint needs --scene (its test frames)")
         return 2
-    from structpose_ros.model.precision import PrecisionError
-
     try:
         return latency.run(LatencyOptions(args.repeats, args.warmup, sizes, args.device,
                                           args.threads, tuple(args.precisions.split(",")),
                                           args.checkpoint, args.scene, args.frames))
-    except PrecisionError as err:
+    except ValueError as err:   # PrecisionError, CheckpointError, MapSetError, SourceError
         print(f"structpose bench latency: {err}")
         return 2

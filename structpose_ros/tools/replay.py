@@ -12,7 +12,10 @@ what the node would publish for it, plus the ground truth, into ``OUT.mcap``:
 
 Then it prints the evaluation summary. CHECKPOINT may be a map set file
 (:mod:`structpose_ros.pipeline.map_set`, ``--map-hint`` as the node's ``map_hint``): each
-pose is then in the chosen map's frame, and the summary says how often each map answered.
+pose is then in the chosen map's frame, and the summary says how often each map answered;
+``--expect-map`` names the map of the area the bag shows, whose ``scene_to_map`` and
+``frame_id`` place the ground truth (the errors assume the answering map's frame is that
+one).
 """
 
 from __future__ import annotations
@@ -43,8 +46,11 @@ PREFIX = f"/{tp.NODE_NAME}"
 
 
 def write_result(writer: BagWriter, result: FrameResult, config: NodeConfig,
-                 frames: RobotFrames, debug: bool) -> None:
-    """Write one frame's outputs (and its ground truth) into an output bag."""
+                 frames: RobotFrames, debug: bool, gt_frame: str = "") -> None:
+    """Write one frame's outputs (and its ground truth) into an output bag.
+
+    The ground truth is moved by ``frames`` into ``gt_frame`` (default: the map frame).
+    """
     stamp = result.stamp_ns
     pose = result.decision.pose
     if pose is not None:
@@ -58,8 +64,8 @@ def write_result(writer: BagWriter, result: FrameResult, config: NodeConfig,
             writer.write(f"{PREFIX}/debug/{name}",
                          image_message(img, "bgr8", stamp, result.frame_id), stamp)
     if result.gt is not None:
-        writer.write(tp.GROUND_TRUTH_POSE_TOPIC, pose_stamped(frames.camera_in_map(result.gt),
-                                                              stamp, config.map_frame), stamp)
+        writer.write(tp.GROUND_TRUTH_POSE_TOPIC, pose_stamped(
+            frames.camera_in_map(result.gt), stamp, gt_frame or config.map_frame), stamp)
 
 
 def open_output(path: Path, debug: bool) -> BagWriter:
@@ -95,6 +101,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-frame", default="map")
     parser.add_argument("--map-hint", default="",
                         help="map set: the maps that may answer, comma-separated (default all)")
+    parser.add_argument("--expect-map", default="",
+                        help="map set: the map of the area the bag shows; its scene_to_map "
+                             "and frame_id place the bag's ground truth (default: identity, "
+                             "the map frame)")
     parser.add_argument("--solver", choices=("", *SOLVERS), default="",
                         help="as the node's solver (default: the checkpoint's)")
     parser.add_argument("--rectify", action="store_true",
@@ -132,6 +142,31 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
     return NodeConfig.from_parameters(values)
 
 
+def _open_models(config: NodeConfig, expect_map: str) -> tuple[Any, Any, RobotFrames, str]:
+    """(model, map set or None, the ground truth's frames and frame_id) of the replay."""
+    from structpose_ros.model.relocalizer import Relocalizer
+    from structpose_ros.pipeline.map_set import describe_maps, open_models
+
+    config.require_map_options()
+    frames = config.frames()
+    relocalizer, maps = open_models(
+        config.model_path, config.map_frame,
+        lambda path: Relocalizer(path, config.device, solver=config.solver),
+        log=lambda m: print(m, file=sys.stderr))
+    if maps is None:
+        if expect_map:
+            raise ValueError(f"--expect-map needs a map set, got the checkpoint "
+                             f"{config.model_path}")
+        return relocalizer, None, frames, config.map_frame
+    maps.restrict(config.map_hint)
+    print(f"map set {config.model_path}: {describe_maps(maps.candidates)}", file=sys.stderr)
+    if not expect_map:
+        return relocalizer, maps, frames, config.map_frame
+    spec = maps.map(expect_map).spec
+    return relocalizer, maps, RobotFrames(spec.scene_to_map, frames.camera_to_base), \
+        spec.frame_id
+
+
 def run(args: argparse.Namespace) -> int:
     """Replay, write OUT.mcap, print the summary; 1 for unusable input."""
     from tqdm import tqdm
@@ -140,32 +175,22 @@ def run(args: argparse.Namespace) -> int:
     from structpose_ros.bag.reader import BagError
     from structpose_ros.model.checkpoint import CheckpointError
     from structpose_ros.model.covariance_scale import resolve_covariance_scale
-    from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.node.config import ConfigError
-    from structpose_ros.pipeline.map_set import describe_maps, open_models
 
-    def load(path: Path) -> Relocalizer:
-        return Relocalizer(path, config.device, solver=config.solver)
+    try:
+        config = config_from_args(args)
+        relocalizer, maps, gt_frames, gt_frame = _open_models(config, args.expect_map)
+    except (ConfigError, CheckpointError, ValueError) as err:
+        print(f"structpose replay: {err}", file=sys.stderr)
+        return 1
 
-    def scale_of(model: Relocalizer) -> tuple[Any, str]:
+    def scale_of(model: Any) -> tuple[Any, str]:
         return resolve_covariance_scale(config.position_covariance_scale,
                                         config.rotation_covariance_scale,
                                         model.checkpoint.extra, model.solver.name)
 
-    try:
-        config = config_from_args(args)
-        config.require_map_options()
-        frames = config.frames()
-        relocalizer, maps = open_models(config.model_path, config.map_frame, load,
-                                        log=lambda m: print(m, file=sys.stderr))
-        if maps is not None:
-            maps.restrict(config.map_hint)
-            maps.set_covariance_scales(lambda model: scale_of(model)[0])
-            print(f"map set {config.model_path}: {describe_maps(maps.candidates)}",
-                  file=sys.stderr)
-    except (ConfigError, CheckpointError, ValueError) as err:
-        print(f"structpose replay: {err}", file=sys.stderr)
-        return 1
+    if maps is not None:
+        maps.set_covariance_scales(lambda model: scale_of(model)[0])
     scale, source = scale_of(relocalizer)
     print(f"pose solver: {relocalizer.solver.describe()}; covariance scales: {source}",
           file=sys.stderr)
@@ -183,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
                                       bag_config_from_args(args), report,
                                       measured_depth=args.measured_depth),
                            desc=f"replay {args.bag.name}", unit="frame", file=sys.stderr):
-            write_result(writer, result, config, frames, debug)
+            write_result(writer, result, config, gt_frames, debug, gt_frame)
             result.prediction = None  # keep memory flat: the summary needs poses only
             results.append(result)
     except (BagError, ValueError) as err:
@@ -201,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     writer.close()
     print(f"wrote {args.out}")
-    print(summarise(results, frames).table())
+    print(summarise(results, gt_frames).table())
     if maps is not None:
         answered = Counter(r.map_name for r in results if r.decision.pose is not None)
         print("published per map: " + ", ".join(f"{n} {answered[n]}" for n in maps.names))

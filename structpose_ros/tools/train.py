@@ -142,8 +142,9 @@ def _calibrate_int8(args: argparse.Namespace, model: Path) -> None:
             CALIBRATION_FRAMES, CALIBRATION_FRAMES)
         held = spread_frames(FrameSource(args.source, replace(config, holdout="only")), 100)
         calibration, kept = quantise(f32, train, held, search)
-    except ValueError as err:
-        print(f"structpose train: warning: int8 was not calibrated ({err}); 'structpose "
+    except (ValueError, RuntimeError) as err:   # RuntimeError: torch's FX quantisation
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"structpose train: warning: int8 was not calibrated ({first}); 'structpose "
               f"quantize {model} SOURCE' does it", file=sys.stderr)
         return
     print(describe(calibration, kept, str(args.source)))
@@ -175,8 +176,8 @@ def _check_forgetting(args: argparse.Namespace, old: Path, new: Path, device: ob
     try:
         held = FrameSource(source, replace(source_config_from_args(args), holdout="only",
                                            depth="ignore"))
-        before, after = (evaluate(StructposeEstimator(m, str(device)), held,
-                                  progress=False).summary for m in (old, new))
+        before, after = (evaluate(StructposeEstimator(m, str(device), precision="float32"),
+                                  held, progress=False).summary for m in (old, new))
     except ValueError as err:   # SourceError, DatasetError, BagError: all ValueErrors
         print(f"structpose train: warning: forgetting not checked on {source} ({err})",
               file=sys.stderr)
@@ -282,7 +283,8 @@ def _train(args: argparse.Namespace, world: World) -> int:
             f"mean depth {data.stats.mean_depth:.3f} m; K at input size "
             f"{np.round(np.asarray(data.K_input), 3).tolist()}")
         trainer = Trainer(config, data, args.out_dir, device, progress=progress,
-                          provenance={"source": str(args.source), "frames": source.describe()},
+                          provenance={"source": str(args.source.resolve()),
+                                      "frames": source.describe()},
                           world=world)
         result = trainer.run(resume=args.resume)
         if args.holdout == "exclude" and world.main:

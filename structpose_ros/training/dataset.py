@@ -213,8 +213,8 @@ def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, brightness: float,
     the first three factors is drawn uniformly from [1 - x, 1 + x] and they are always drawn
     (in this order) so that the random stream does not depend on which are enabled; the
     white balance's two gains (same rule) and the power (log-uniform in [1 / (1 + x),
-    1 + x]) are drawn only when enabled, so that turning them on changes nothing else of a
-    run that had them off.
+    1 + x]) are drawn only when enabled, so that a run with them off draws what it drew
+    before they existed.
     """
     b, c, s = (rng.uniform(1 - x, 1 + x) for x in (brightness, contrast, saturation))
     img = rgb.astype(np.float32) / 255.0

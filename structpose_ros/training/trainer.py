@@ -40,7 +40,12 @@ from tqdm import tqdm
 
 from structpose_ros.core.camera import CameraModel
 from structpose_ros.core.geometry import rotation_error_deg
-from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from structpose_ros.model.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 from structpose_ros.model.network import (
     NetworkOutput,
     StructPoseNet,
@@ -52,6 +57,7 @@ from structpose_ros.model.solver import KABSCH
 from structpose_ros.training.config import ConfigError, TrainConfig, from_dict
 from structpose_ros.training.dataset import (
     GeometryDataset,
+    SceneStatistics,
     TrainingData,
     collate,
     epoch_order,
@@ -254,6 +260,8 @@ class Trainer:
             self.log(f"training precision {self.precision} ({why})")
         self.scaler = torch.amp.GradScaler(self.device.type) \
             if self.precision == "float16" else None
+        #: The map ``init_from`` updates (None: training from scratch).
+        self.map_to_update = self._map_to_update(config.init_from) if config.init_from else None
 
     # ----------------------------------------------------------------------------- setup
     def build_network(self) -> StructPoseNet:
@@ -263,8 +271,8 @@ class Trainer:
         """
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        if cfg.init_from:
-            return self._network_of_map(cfg.init_from).to(self.device)
+        if self.map_to_update is not None:
+            return self.map_to_update.build_network().to(self.device)
         net = StructPoseNet(cfg.model)
         if cfg.backbone_weights:
             load_backbone_weights(net, cfg.backbone_weights)
@@ -272,8 +280,13 @@ class Trainer:
         net.set_scene_statistics(list(self.data.stats.scene_mean), self.data.stats.mean_depth)
         return net.to(self.device)
 
-    def _network_of_map(self, path: str) -> StructPoseNet:
-        """The network of the checkpoint ``path`` (TrainingError where it does not fit)."""
+    def _map_to_update(self, path: str) -> Checkpoint:
+        """The checkpoint ``init_from`` names, whose scene statistics replace the data's.
+
+        The targets are centred on the map's scene mean and its proximity parameter, as its
+        network expects, so that the updated model stays in the map's frame and scale.
+        TrainingError where the checkpoint does not load or its network differs.
+        """
         try:
             ckpt = load_checkpoint(path)
         except CheckpointError as err:
@@ -284,12 +297,13 @@ class Trainer:
                     if old.get(k) != new.get(k)]
             raise TrainingError(f"init_from {path}: its network differs from this config's "
                                 f"({'; '.join(diff[:3])}): train with the map's settings")
+        own = self.data.stats
         self.log(f"weights and scene statistics from {path} (scene mean "
                  f"{[round(v, 3) for v in ckpt.scene_mean]} m, mean depth "
                  f"{ckpt.mean_depth:.3f} m; this recording's: "
-                 f"{[round(v, 3) for v in self.data.stats.scene_mean]} m, "
-                 f"{self.data.stats.mean_depth:.3f} m)")
-        return ckpt.build_network()
+                 f"{[round(v, 3) for v in own.scene_mean]} m, {own.mean_depth:.3f} m)")
+        self.data.stats = SceneStatistics(ckpt.scene_mean, ckpt.mean_depth, own.pixels)
+        return ckpt
 
     def optimizer(self, net: StructPoseNet, stage: int) -> torch.optim.Adam:
         """Adam for a stage: one group (stage 1) or weighting CNN + the rest (stage 2)."""
