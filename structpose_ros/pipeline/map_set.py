@@ -1,9 +1,8 @@
 """Several maps behind one predictor: one model per area, the best one answering each frame.
 
-Areas: floors, rooms, buildings.
-
-A map set file (YAML; the node's ``model_path``, replay's and evaluate's CHECKPOINT) lists
-the maps, each a checkpoint of ``structpose train``::
+An area is what one recording maps: a floor, a room, a building. A map set file (YAML; the
+node's ``model_path``, replay's and evaluate's CHECKPOINT) lists the maps, each a
+checkpoint of ``structpose train``::
 
     maps:
       - name: floor1
@@ -18,11 +17,12 @@ the maps, each a checkpoint of ``structpose train``::
 :meth:`MapSet.predict` runs every candidate map on the frame and answers with the one whose
 ``quality`` is highest (the calibrated probability that the pose is within tolerance, where
 the checkpoint stores a confidence; ties: the first in the file), its pose and scene points
-moved into that map's ``frame_id``: a :class:`MapPrediction`, which names the map. ``hint``
-restricts the candidates (the floor the robot knows it is on). A map whose checkpoint does
+moved into that map's ``frame_id``: a :class:`MapPrediction`, which names the map.
+:meth:`MapSet.restrict` (the node's ``map_hint``) limits the candidates (the floor the robot
+knows it is on). A map whose checkpoint does
 not load is left out with a one-line error naming it (:attr:`MapSet.broken`); the others
 work. Every candidate runs the whole network, so latency and memory grow with the number of
-candidates (README, "Map sets").
+candidates (README, "Sites").
 """
 
 from __future__ import annotations
