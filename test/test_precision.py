@@ -122,11 +122,13 @@ def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_pose
     scene = write_tiny_scene(tmp_path / "scene", train_frames=12, test_frames=1)
     ckpt = make_checkpoint(tmp_path / "tiny.pt", 64, 48)
     res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "quantize",
-                          str(ckpt), str(scene), "--frames", "4", "--write"],
+                          str(ckpt), str(scene), "--frames", "4", "--max-float", "0",
+                          "--write"],
                          capture_output=True, text=True, timeout=300, cwd=REPO)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "calibrated on 4 training frames" in res.stdout
     assert "checked on 2 near-path validation frames" in res.stdout
+    assert "choosing the float32 modules on 6 training frames" in res.stdout
     stored = load_checkpoint(ckpt).extra[CHECKPOINT_KEY]
     assert stored["frames"] == 4 and isinstance(stored["check"]["passed"], bool)
     assert stored["format"] == 2 and stored["float_modules"][:3] == list(FLOAT_MODULES)
@@ -172,17 +174,23 @@ def test_float_module_search_keeps_the_module_that_lowers_the_excess_most_until_
     assert keep == [] and excess == 2.0   # nothing helps: nothing kept float
 
 
-def test_calibration_frames_and_search_frames_are_disjoint_and_spread():
-    from structpose_ros.evaluation.quantisation import interleave
+def test_calibration_frames_are_spread_and_the_search_frames_spread_over_the_rest(tmp_path):
+    from tiny_scene import write_tiny_scene
 
-    first, second = interleave(list(range(64)), 32, 32)
-    assert len(first) == len(second) == 32 and not set(first) & set(second)
-    assert second[:3] == [1, 3, 5]
-    first, second = interleave(list(range(10)), 7, 3)
-    assert second == [3, 6, 9] and first == [0, 1, 2, 4, 5, 7, 8]
-    first, second = interleave(list(range(10)), 4, 32)   # too few: calibration first
-    assert len(first) == 4 and len(second) == 6 and not set(first) & set(second)
-    assert interleave(list(range(5)), 32, 0) == (list(range(5)), [])
+    from structpose_ros.evaluation.quantisation import calibration_and_search_frames, even_picks
+    from structpose_ros.training.sources import FrameSource, SourceConfig
+
+    assert even_picks(10, 4) == [0, 3, 6, 9] and even_picks(3, 8) == [0, 1, 2]
+    assert even_picks(0, 4) == [] and even_picks(5, 0) == []
+    source = FrameSource(write_tiny_scene(tmp_path / "room", train_frames=10, test_frames=1,
+                                          size=(64, 48)), SourceConfig(depth="ignore"))
+    calibration, search = calibration_and_search_frames(source, 4, 3)
+    names = [f.name for f in source]
+    assert [f.name for f in calibration] == [names[i] for i in (0, 3, 6, 9)]
+    assert [f.name for f in search] == [names[i] for i in (1, 4, 8)]   # of 1 2 4 5 7 8
+    alone = calibration_and_search_frames(source, 4, 0)[0]   # the same, searching or not
+    assert [f.name for f in alone] == [f.name for f in calibration]
+    assert len(calibration_and_search_frames(source, 8, 8)[1]) == 2   # only 2 left
 
 
 @needs_avx2

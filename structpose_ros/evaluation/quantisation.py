@@ -26,26 +26,27 @@ from structpose_ros.training.sources import FrameSource, SourceFrame
 MAX_FLOAT = 3
 
 
-def spread_frames(source: FrameSource, limit: int) -> list[SourceFrame]:
-    """Up to ``limit`` frames of ``source``, spread evenly (the first ones of a stream)."""
-    if not source.random_access:
-        return list(itertools.islice(source, limit))
-    if not len(source):
+def even_picks(n: int, count: int) -> list[int]:
+    """Up to ``count`` of the indices 0..n-1, spread evenly (both ends included)."""
+    if n <= 0 or count <= 0:
         return []
-    picks = np.unique(np.linspace(0, len(source) - 1, min(limit, len(source))).round())
-    return [source.get(int(i)) for i in picks]
+    return [int(i) for i in np.unique(np.linspace(0, n - 1, min(count, n)).round())]
 
 
-def interleave(frames: list[Any], first: int, second: int) -> tuple[list[Any], list[Any]]:
-    """``frames`` split into up to ``first`` and up to ``second`` frames.
+def calibration_and_search_frames(source: FrameSource, calibration: int, search: int
+                                  ) -> tuple[list[SourceFrame], list[SourceFrame]]:
+    """(calibration frames, search frames) of ``source``.
 
-    The second set is spread evenly among the first; the first gets its count before it.
+    Up to ``calibration`` frames spread evenly over it, and up to ``search`` others spread
+    evenly over the rest (of a stream: the first ones, then the next).
     """
-    n = len(frames)
-    second = max(0, min(second, n - first))
-    into_second = [(i + 1) * second // n > i * second // n for i in range(n)]
-    return ([f for f, s in zip(frames, into_second) if not s][:first],
-            [f for f, s in zip(frames, into_second) if s])
+    if not source.random_access:
+        frames = list(itertools.islice(source, calibration + search))
+        return frames[:calibration], frames[calibration:]
+    first = even_picks(len(source), calibration)
+    rest = [i for i in range(len(source)) if i not in set(first)]
+    second = [rest[i] for i in even_picks(len(rest), search)]
+    return [source.get(i) for i in first], [source.get(i) for i in second]
 
 
 def check(reference_model: Relocalizer, int8: Relocalizer, frames: list[SourceFrame],
@@ -151,5 +152,5 @@ def describe(calibration: dict[str, Any], kept: list[str], source: str) -> str:
                "failed (precision auto keeps float32; int8 stays available when asked)"))
 
 
-__all__ = ["MAX_FLOAT", "check", "choose_float_modules", "describe", "interleave", "quantise",
-           "spread_frames"]
+__all__ = ["MAX_FLOAT", "calibration_and_search_frames", "check", "choose_float_modules",
+           "describe", "even_picks", "quantise"]

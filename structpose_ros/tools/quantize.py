@@ -70,10 +70,9 @@ def run(args: argparse.Namespace) -> int:
 
     from structpose_ros.bag.reader import BagError
     from structpose_ros.evaluation.quantisation import (
+        calibration_and_search_frames,
         describe,
-        interleave,
         quantise,
-        spread_frames,
     )
     from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint, update_extra
     from structpose_ros.model.quantize import CHECKPOINT_KEY
@@ -88,10 +87,9 @@ def run(args: argparse.Namespace) -> int:
         config = SourceConfig(split="train", bag=bag_config_from_args(args), depth="ignore")
         training = FrameSource(args.source, replace(config, holdout="exclude"),
                                need_pose=search_n > 0)
-        train, search = interleave(spread_frames(training, args.frames + search_n),
-                                   args.frames, search_n)
-        held = [f for f in spread_frames(FrameSource(args.source, replace(
-            config, holdout="only"), need_pose=True), args.check_frames)
+        train, search = calibration_and_search_frames(training, args.frames, search_n)
+        held = [f for f in calibration_and_search_frames(FrameSource(args.source, replace(
+            config, holdout="only"), need_pose=True), args.check_frames, 0)[0]
             if f.pose_cam_to_world is not None]
         if not held:
             raise ValueError(f"{args.source}: no posed near-path validation frame to check "

@@ -118,10 +118,9 @@ def _calibrate_int8(args: argparse.Namespace, model: Path) -> None:
     from dataclasses import replace
 
     from structpose_ros.evaluation.quantisation import (
+        calibration_and_search_frames,
         describe,
-        interleave,
         quantise,
-        spread_frames,
     )
     from structpose_ros.model.checkpoint import load_checkpoint, update_extra
     from structpose_ros.model.precision import INT8_FLAG, cpu_flags
@@ -137,10 +136,11 @@ def _calibrate_int8(args: argparse.Namespace, model: Path) -> None:
     try:
         f32 = Relocalizer(load_checkpoint(model), "cpu", channels_last=False,
                           log=lambda _m: None)
-        train, search = interleave(spread_frames(FrameSource(
-            args.source, replace(config, holdout="exclude")), 2 * CALIBRATION_FRAMES),
-            CALIBRATION_FRAMES, CALIBRATION_FRAMES)
-        held = spread_frames(FrameSource(args.source, replace(config, holdout="only")), 100)
+        train, search = calibration_and_search_frames(FrameSource(
+            args.source, replace(config, holdout="exclude")), CALIBRATION_FRAMES,
+            CALIBRATION_FRAMES)
+        held = calibration_and_search_frames(FrameSource(
+            args.source, replace(config, holdout="only")), 100, 0)[0]
         calibration, kept = quantise(f32, train, held, search)
     except (ValueError, RuntimeError) as err:   # RuntimeError: torch's FX quantisation
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
