@@ -29,7 +29,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from structpose_ros.model.config import SOLVERS
-from structpose_ros.tools.options import add_source_arguments, source_config_from_args
+from structpose_ros.tools.options import (
+    add_map_set_arguments,
+    add_source_arguments,
+    source_config_from_args,
+)
 
 if TYPE_CHECKING:
     from structpose_ros.evaluation.estimators import Estimator
@@ -59,11 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--photometric", default="", metavar="all|NAME,NAME",
                         help="also evaluate under these changes of the light: all, or of "
                              f"{', '.join(c.name for c in CHANGES)}")
-    parser.add_argument("--map-hint", default="",
-                        help="map set: the maps that may answer, comma-separated (default all)")
-    parser.add_argument("--expect-map", default="",
-                        help="map set: the map of the area the frames show (their ground truth "
-                             "is in its scene frame)")
+    add_map_set_arguments(parser)
     parser.add_argument("--out", type=Path, default=None, help="output folder")
     parser.add_argument("--examples", type=int, default=4, help="frames in examples.png")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")

@@ -136,3 +136,13 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             raise ConfigError(f"--profile {name} contradicts {args.config}: profile "
                               f"{data['profile']}")
     return build_config(name or "paper", args.config, flag_overrides(args))
+
+
+def add_map_set_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--map-hint`` and ``--expect-map``, for commands whose CHECKPOINT may be a map set."""
+    parser.add_argument("--map-hint", default="",
+                        help="map set: the maps that may answer, comma-separated (default all)")
+    parser.add_argument("--expect-map", default="",
+                        help="map set: the map of the area the frames show; its scene_to_map "
+                             "and frame_id place their ground truth (default: identity, the "
+                             "map frame)")

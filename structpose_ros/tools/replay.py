@@ -39,7 +39,11 @@ from structpose_ros.msgs.builders import (
 )
 from structpose_ros.msgs.debug_images import debug_images
 from structpose_ros.node.config import NodeConfig
-from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
+from structpose_ros.tools.options import (
+    add_bag_arguments,
+    add_map_set_arguments,
+    bag_config_from_args,
+)
 
 #: Output topic prefix, as the node's private namespace when it runs as /relocalize.
 PREFIX = f"/{tp.NODE_NAME}"
@@ -99,12 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-to-base", type=float, nargs=7, default=None,
                         metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
     parser.add_argument("--map-frame", default="map")
-    parser.add_argument("--map-hint", default="",
-                        help="map set: the maps that may answer, comma-separated (default all)")
-    parser.add_argument("--expect-map", default="",
-                        help="map set: the map of the area the bag shows; its scene_to_map "
-                             "and frame_id place the bag's ground truth (default: identity, "
-                             "the map frame)")
+    add_map_set_arguments(parser)
     parser.add_argument("--solver", choices=("", *SOLVERS), default="",
                         help="as the node's solver (default: the checkpoint's)")
     parser.add_argument("--rectify", action="store_true",
