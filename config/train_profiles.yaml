@@ -29,6 +29,10 @@ paper:
   stage1_schedule: step
   stage1_lr_step_epochs: 20
   stage1_lr_gamma: 0.1
+  stage1_warmup: 0.0
+  stage1_crop_width: 0
+  stage1_crop_height: 0
+  stage1_crop_share: 0.0
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0
@@ -92,6 +96,10 @@ cpu:
   stage1_schedule: cosine
   stage1_lr_step_epochs: 20
   stage1_lr_gamma: 0.1
+  stage1_warmup: 0.0
+  stage1_crop_width: 0
+  stage1_crop_height: 0
+  stage1_crop_share: 0.0
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0
@@ -155,6 +163,10 @@ demo:
   stage1_schedule: cosine
   stage1_lr_step_epochs: 20
   stage1_lr_gamma: 0.1
+  stage1_warmup: 0.0
+  stage1_crop_width: 0
+  stage1_crop_height: 0
+  stage1_crop_share: 0.0
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0

@@ -49,27 +49,46 @@ def test_step_statistics_count_steps_frames_and_the_data_wait(tmp_path):
 
 
 @pytest.mark.e2e
-def test_quick_run_trains_each_budget_and_a_reference_and_draws_the_curve(tmp_path, capsys):
+def test_quick_run_trains_each_lever_at_each_budget_against_one_reference(tmp_path, capsys):
     from structpose_ros.tools.cli import main
 
     lever = tmp_path / "lever.yaml"
     lever.write_text("stage2_lr_weights: 0.002\n")
+    crops = tmp_path / "crops.yaml"
+    crops.write_text("{stage1_crop_width: 80, stage1_crop_height: 64, stage1_crop_share: 0.5}\n")
     out = tmp_path / "bench"
     assert main(["bench", "mapping", "--quick", "--no-progress", "--out", str(out),
-                 "--train-config", str(lever), "--reference-min", "0.15"]) == 0
+                 "--train-config", str(lever), "--train-config", str(crops),
+                 "--reference-min", "0.15"]) == 0
     text = capsys.readouterr().out
     assert "reference cpu 0.15 min" in text
-    assert "[FAIL] not judged: the reference (reference cpu 0.15 min) must train longer" in text
+    for name in ("lever", "crops"):
+        assert f"[FAIL] {name}: not judged: the reference (reference cpu 0.15 min) must " \
+            "train longer" in text
     results = json.loads((out / "results.json").read_text())
-    assert [r["label"] for r in results["runs"]] == ["0.1 min", "0.2 min",
-                                                     "reference cpu 0.15 min"]
+    assert [r["label"] for r in results["runs"]] == [
+        "lever 0.1 min", "lever 0.2 min", "crops 0.1 min", "crops 0.2 min",
+        "reference cpu 0.15 min"]
+    assert [c["lever"] for c in results["claims"]] == ["lever", "crops"]
     for r in results["runs"]:
         assert r["steps"] > 0 and r["frames_per_s"] > 0 and 0 <= r["data_wait_share"] < 1
         assert r["near"]["frames"] > 0 and r["far"]["frames"] > 0
     assert (out / "learning_curve.png").stat().st_size > 10_000
-    assert not (out / "0.1-min" / "checkpoints").exists()   # dropped: ~270 MB each
+    assert not (out / "lever-0.1-min" / "checkpoints").exists()   # dropped: ~270 MB each
     # Each budget's row is kept as soon as it is measured.
-    assert json.loads((out / "0.1-min" / "run.json").read_text())["near"] == \
+    assert json.loads((out / "lever-0.1-min" / "run.json").read_text())["near"] == \
         results["runs"][0]["near"]
-    rows = list(csv.DictReader(open(out / "0.1-min" / "steps.csv")))
+    rows = list(csv.DictReader(open(out / "lever-0.1-min" / "steps.csv")))
     assert all(float(r["data_wait_s"]) >= 0 for r in rows)
+
+
+def test_levers_need_distinct_names_other_than_cpu(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "cpu.yaml").write_text("stage1_lr: 0.001\n")
+    assert main(["bench", "mapping", "--train-config", str(tmp_path / "a" / "cpu.yaml"),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "need distinct names other than 'cpu'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

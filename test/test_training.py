@@ -705,3 +705,63 @@ def test_white_balance_and_gamma_jitter_change_colour_only_when_enabled():
     np.testing.assert_array_equal(run(white_balance=0.3)[0], wb)   # deterministic
     with pytest.raises(tc.ConfigError, match="jitter_white_balance must be < 1"):
         tc.profile("cpu").replace(jitter_white_balance=1.0)
+
+
+def test_a_crop_keeps_each_cells_own_targets_and_moves_the_principal_point(scene):
+    from structpose_ros.training.dataset import crop_batch, crop_offset
+
+    cfg = tc.profile("cpu").replace(**TINY)
+    data = _data(scene, cfg)
+    batch = collate([GeometryDataset(data, cfg, augment=False)[i] for i in range(2)])
+    crop = crop_batch(batch, 16, 16, 32, 32)
+    assert crop["image"].shape[-2:] == (32, 32)
+    torch.testing.assert_close(crop["image"], batch["image"][..., 16:48, 16:48])
+    for key in ("scene8", "prox8", "valid8", "inside8"):
+        torch.testing.assert_close(crop[key], batch[key][..., 2:6, 2:6])
+    for key in ("prox16", "valid16", "inside16"):
+        torch.testing.assert_close(crop[key], batch[key][..., 1:3, 1:3])
+    torch.testing.assert_close(crop["K"][:, :2, 2], batch["K"][:, :2, 2] - 16)
+    torch.testing.assert_close(crop["pose"], batch["pose"])
+    with pytest.raises(ValueError, match="not on the 1/16 grid"):
+        crop_batch(batch, 8, 0, 32, 32)
+    rng = np.random.default_rng(0)
+    offsets = {crop_offset(64, 48, (32, 32), rng) for _ in range(200)}
+    assert offsets == {(x, y) for x in (0, 16, 32) for y in (0, 16)}
+
+
+def test_warmup_rises_linearly_from_the_floor_then_the_schedule_runs_over_the_rest():
+    from structpose_ros.training.trainer import lr_factor
+
+    cfg = tc.profile("cpu").replace(stage1_warmup=0.2)
+    f = [lr_factor("cosine", p, 0, cfg, 10, cfg.stage1_warmup) for p in (0.0, 0.1, 0.2, 0.6, 1.0)]
+    assert f == pytest.approx([0.01, 0.505, 1.0, 0.505, 0.01])
+    assert lr_factor("cosine", 0.5, 0, cfg, 10) == pytest.approx(0.505)   # no warmup
+
+
+@pytest.mark.parametrize("fields, words", [
+    ({"stage1_crop_width": 24, "stage1_crop_height": 32}, "multiples of 16"),
+    ({"stage1_crop_width": 80, "stage1_crop_height": 32}, "within the input size"),
+    ({"stage1_warmup": 1.0}, "stage1_warmup must be in [0, 1)"),
+])
+def test_crops_off_the_grid_or_outside_the_image_and_a_whole_stage_of_warmup_are_refused(
+        fields, words):
+    with pytest.raises(tc.ConfigError, match=__import__("re").escape(words)):
+        tc.profile("cpu").replace(**TINY, stage1_crop_share=0.5, **fields)
+
+
+def test_stage1_trains_on_crops_for_its_crop_share_then_on_whole_images(scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=1,
+                                    stage1_crop_width=32, stage1_crop_height=32,
+                                    stage1_crop_share=0.5, keep_checkpoints=1)
+    seen: list[tuple[int, tuple[int, ...]]] = []
+
+    class Spy(Trainer):
+        def step(self, model, net, opt, stage, batch):
+            seen.append((stage, tuple(batch["image"].shape[-2:])))
+            return super().step(model, net, opt, stage, batch)
+
+    Spy(cfg, _data(scene, cfg), tmp_path / "run", progress=False, log=lambda m: None).run()
+    stage1 = [shape for stage, shape in seen if stage == 1]
+    half = len(stage1) // 2
+    assert set(stage1[:half]) == {(32, 32)} and set(stage1[half:]) == {(48, 64)}
+    assert {shape for stage, shape in seen if stage == 2} == {(48, 64)}

@@ -1,11 +1,12 @@
 """``structpose bench mapping``: how long must a site be mapped? A learning curve.
 
-Trains the cpu profile (``--train-config`` applied over it) on one scene once per budget of
-a list (minutes of training on this machine; 3/4 geometry stage, 1/4 pose stage, the
-budget, not the profile's epoch counts, ends each stage and drives its cosine schedule, as
-in ``bench accuracy``), evaluates every model on the near-path validation blocks and on a
-far set, and prints and plots (``learning_curve.png``) the median errors against the
-training minutes, with steps/s, frames/s and the share of step time spent waiting for data.
+Trains the cpu profile (or each lever: a ``--train-config`` applied over it) on one scene
+once per budget of a list (minutes of training on this machine; 3/4 geometry stage, 1/4
+pose stage, the budget, not the profile's epoch counts, ends each stage and drives its
+cosine schedule, as in ``bench accuracy``), evaluates every model on the near-path
+validation blocks and on a far set, and prints and plots (``learning_curve.png``) the
+median errors against the training minutes, with steps/s, frames/s and the share of step
+time spent waiting for data.
 
 Scene: a 7-Scenes-layout folder (``SCENE``, far set ``--far-split``), or without one the
 synthetic benchmark room rendered with 800 mapping frames (four sequences of 200, their
@@ -14,9 +15,9 @@ The training frames are prepared once and shared by every budget.
 
 The claim (PASS/FAIL): the smallest budget of at most :data:`CLAIM_MIN` minutes whose
 near-path and far median position errors are each within 5 % of the reference run's. The
-reference is the largest budget of the list, or with ``--train-config`` the unmodified cpu
-profile at ``--reference-min`` (default the largest budget), trained in the same command:
-the baseline a lever is measured against.
+reference is the largest budget of the list, or with levers the unmodified cpu profile at
+``--reference-min`` (default the largest budget), trained once in the same command: the
+baseline every lever is measured against (a claim line per lever).
 
 Full run (budgets 5, 10, 20, 50): about 90 minutes on 2 CPU cores; ``--quick``: a tiny
 scene and budgets of a few seconds, a smoke run of the harness whose numbers mean nothing.
@@ -44,6 +45,8 @@ MAPPING: dict[str, Any] = {"train_frames": 200, "train_sequences": 4, "test_fram
                            "test_sequences": 1, "validation_sequences": 1,
                            "image_size": (640, 480)}
 QUICK_BUDGETS_MIN = (0.1, 0.2)
+#: The evaluation sets of every run: (plot label, BudgetRun field).
+_SETS = (("near-path", "near"), ("far", "far"))
 #: The claim's largest budget (minutes) and tolerance against the reference's medians.
 CLAIM_MIN = 20.0
 CLAIM_TOLERANCE = 0.05
@@ -55,11 +58,13 @@ class MappingOptions:
 
     scene: Path | None = None
     budgets_min: tuple[float, ...] = (5.0, 10.0, 20.0, 50.0)
-    #: With ``train_config``: the unmodified cpu profile's budget (None: the largest one).
+    #: With ``train_configs``: the unmodified cpu profile's budget (None: the largest one).
     reference_min: float | None = None
     out: Path = Path("runs/bench-mapping")
     far_split: str = "test"     # of a SCENE folder; the synthetic room uses its validation
-    train_config: Path | None = None
+    #: Levers: TrainConfig YAML files applied over the cpu profile, each trained at every
+    #: budget against one reference run of the unmodified profile.
+    train_configs: tuple[Path, ...] = ()
     seed: int = 0
     device: str = "cpu"
     quick: bool = False
@@ -157,6 +162,15 @@ def _prepare(scene: Path, config: TrainConfig, progress: bool) -> TrainingData:
                         config.input_size, progress=progress, keep_depth=config.needs_full_depth)
 
 
+def _data_for(config: TrainConfig, scene: Path, prepared: dict[Any, TrainingData],
+              progress: bool) -> TrainingData:
+    """The training frames ``config`` trains on, prepared once per input size and depth need."""
+    key = (config.input_size, config.needs_full_depth)
+    if key not in prepared:
+        prepared[key] = _prepare(scene, config, progress)
+    return prepared[key]
+
+
 def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, scene: Path,
                         far: tuple[str, str], budget_min: float, opts: MappingOptions,
                         device: Any) -> BudgetRun:
@@ -216,46 +230,57 @@ def run(opts: MappingOptions) -> int:
         scene, far = opts.scene, (opts.far_split, "keep")
         scene_line = f"scene {scene}; far set: its {opts.far_split} split"
     print(scene_line)
-    base = build_config("cpu", opts.train_config).replace(seed=opts.seed, keep_checkpoints=1)
+    levers = opts.train_configs or (None,)
+    bases = [build_config("cpu", lever).replace(seed=opts.seed, keep_checkpoints=1)
+             for lever in levers]
     t0 = time.perf_counter()
-    data = _prepare(scene, base, opts.progress)
+    prepared: dict[Any, TrainingData] = {}
+    data = _data_for(bases[0], scene, prepared, opts.progress)
     prepare_s = time.perf_counter() - t0
     print(f"{len(data)} training frames prepared in {prepare_s:.1f} s (once, for every budget)")
-    runs = [_train_and_evaluate(f"{b:g} min", budget_config(base, 60.0 * b), data, scene, far,
-                                b, opts, device) for b in budgets]
-    reference = runs[-1]
-    if opts.train_config is not None:
+    curves: dict[str, list[BudgetRun]] = {}
+    for lever, base in zip(levers, bases):
+        prefix = "" if lever is None else f"{lever.stem} "
+        curves[prefix.strip() or "cpu"] = [
+            _train_and_evaluate(f"{prefix}{b:g} min", budget_config(base, 60.0 * b),
+                                _data_for(base, scene, prepared, opts.progress), scene, far, b,
+                                opts, device) for b in budgets]
+    reference = curves["cpu"][-1] if "cpu" in curves else None
+    if reference is None:
         ref_min = opts.reference_min or budgets[-1]
         ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
-        same = (ref.input_size, ref.needs_full_depth) == (base.input_size,
-                                                          base.needs_full_depth)
-        ref_data = data if same else _prepare(scene, ref, opts.progress)
-        reference = _train_and_evaluate(f"reference cpu {ref_min:g} min",
-                                        budget_config(ref, 60.0 * ref_min), ref_data, scene,
-                                        far, ref_min, opts, device)
-    ok, sentence = claim(runs, reference)
-    separate = reference is not runs[-1]
-    profile = "cpu profile" + (f" + {opts.train_config}" if opts.train_config else "")
+        reference = _train_and_evaluate(
+            f"reference cpu {ref_min:g} min", budget_config(ref, 60.0 * ref_min),
+            _data_for(ref, scene, prepared, opts.progress), scene, far, ref_min, opts, device)
+    verdicts = [(name, *claim(runs, reference)) for name, runs in curves.items()]
+    separate = "cpu" not in curves
+    profile = "cpu profile" + "".join(f" + {lever}" for lever in opts.train_configs)
+
+    def series(name: str, part: str) -> str:
+        return part if len(curves) == 1 else f"{name}: {part}"
+
+    sets = {series(name, part): [(getattr(r, key)["median_position_m"],
+                                  getattr(r, key)["median_rotation_deg"]) for r in runs]
+            for name, runs in curves.items() for part, key in _SETS}
     plot = learning_curve_plot(
-        [r.train_s / 60 for r in runs],
-        {"near-path": [(r.near["median_position_m"], r.near["median_rotation_deg"])
-                       for r in runs],
-         "far": [(r.far["median_position_m"], r.far["median_rotation_deg"]) for r in runs]},
+        [r.train_s / 60 for r in next(iter(curves.values()))], sets,
         out / "learning_curve.png",
-        reference={"near-path": (reference.near["median_position_m"],
-                                 reference.near["median_rotation_deg"]),
-                   "far": (reference.far["median_position_m"],
-                           reference.far["median_rotation_deg"])} if separate else None,
+        reference={series(name, part): (getattr(reference, key)["median_position_m"],
+                                        getattr(reference, key)["median_rotation_deg"])
+                   for name in curves for part, key in _SETS} if separate else None,
         title=f"bench mapping ({profile})")
-    rows = [*runs, reference] if separate else runs
+    rows = [r for runs in curves.values() for r in runs] + ([reference] if separate else [])
+    claims = [f"[{'PASS' if ok else 'FAIL'}] {'' if name == 'cpu' else name + ': '}{sentence}"
+              for name, ok, sentence in verdicts]
     text = "\n".join([
         host, scene_line, f"training: {profile}, device {device}; {len(data)} frames, batch "
-        f"{base.batch_size}", "", _table(rows), "", f"[{'PASS' if ok else 'FAIL'}] {sentence}",
+        f"{bases[0].batch_size}", "", _table(rows), "", *claims,
         f"curve: {plot}", f"total {(time.perf_counter() - t_start) / 60:.1f} min"])
     (out / "table.txt").write_text(text + "\n")
     (out / "results.json").write_text(json.dumps(jsonable(
         {"scene": str(scene), "budgets_min": list(budgets), "prepare_s": prepare_s,
-         "claim": {"pass": ok, "text": sentence},
+         "claims": [{"lever": name, "pass": ok, "text": sentence}
+                    for name, ok, sentence in verdicts],
          "runs": [r.__dict__ for r in rows]}), indent=2) + "\n")
     print()
     print(text)

@@ -16,8 +16,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "800 mapping frames, rendered into --out)")
     parser.add_argument("--budgets", default="5,10,20,50", metavar="MINUTES",
                         help="training budgets in minutes, increasing (default %(default)s)")
-    parser.add_argument("--train-config", type=Path, default=None, metavar="YAML",
-                        help="TrainConfig fields applied over the cpu profile (a lever); the "
+    parser.add_argument("--train-config", type=Path, action="append", default=[],
+                        metavar="YAML",
+                        help="TrainConfig fields applied over the cpu profile (a lever; "
+                             "repeat for several, each trained at every budget); the "
                              "unmodified profile then trains once as the reference")
     parser.add_argument("--reference-min", type=float, default=None, metavar="MINUTES",
                         help="the reference run's budget with --train-config (default: the "
@@ -48,6 +50,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"structpose bench mapping: --reference-min must be positive, got "
               f"{args.reference_min}", file=sys.stderr)
         return 2
+    names = [p.stem for p in args.train_config]
+    if len(set(names)) < len(names) or "cpu" in names:
+        print(f"structpose bench mapping: --train-config files need distinct names other than "
+              f"'cpu' (their stems label the runs), got {names}", file=sys.stderr)
+        return 2
     return mapping.run(mapping.MappingOptions(
-        args.scene, budgets, args.reference_min, args.out, args.far_split, args.train_config,
+        args.scene, budgets, args.reference_min, args.out, args.far_split, tuple(args.train_config),
         args.seed, args.device, args.quick, not args.no_progress))

@@ -71,6 +71,17 @@ class TrainConfig:
     stage1_schedule: str = "step"
     stage1_lr_step_epochs: int = 20
     stage1_lr_gamma: float = 0.1
+    #: The first share of stage 1 (its progress in [0, 1)) over which the learning rate rises
+    #: linearly from ``cosine_floor`` x to the full rate before the schedule runs over the
+    #: rest: with ``cosine`` and a higher ``stage1_lr``, a one-cycle schedule (0: none).
+    stage1_warmup: float = 0.0
+    #: Stage 1 trains on random crops of ``stage1_crop_width`` x ``stage1_crop_height``
+    #: input pixels (multiples of 16, at most the input size; 0: whole images) for the first
+    #: ``stage1_crop_share`` of its progress: the same scale, fewer pixels a step. Exact:
+    #: the crops are aligned to the 1/16 grid, so every target cell is the frame's own.
+    stage1_crop_width: int = 0
+    stage1_crop_height: int = 0
+    stage1_crop_share: float = 0.0
     #: Weight of the half-resolution (1/16) depth term.
     alpha_half_depth: float = 0.5
     #: Ablation: count only cells with valid depth in L_geom (the paper trains without a mask).
@@ -161,6 +172,7 @@ class TrainConfig:
         if self.shift_max_px % 8:
             raise ConfigError(f"TrainConfig.shift_max_px must be a multiple of 8 (the output "
                               f"stride), got {self.shift_max_px}")
+        self._check_crops()
         for name in ("stage1_schedule", "stage2_schedule"):
             if getattr(self, name) not in SCHEDULES:
                 raise ConfigError(f"TrainConfig.{name} must be one of {SCHEDULES}, "
@@ -171,6 +183,18 @@ class TrainConfig:
         if self.model_storage not in STORAGES:
             raise ConfigError(f"TrainConfig.model_storage must be one of {STORAGES}, got "
                               f"{self.model_storage!r}")
+
+    def _check_crops(self) -> None:
+        if not 0 <= self.stage1_warmup < 1 or not 0 <= self.stage1_crop_share <= 1:
+            raise ConfigError(f"TrainConfig.stage1_warmup must be in [0, 1) and "
+                              f"stage1_crop_share in [0, 1], got {self.stage1_warmup} and "
+                              f"{self.stage1_crop_share}")
+        if not self.stage1_crop_share:
+            return
+        crop = (self.stage1_crop_width, self.stage1_crop_height)
+        if any(c < 16 or c % 16 or c > full for c, full in zip(crop, self.input_size)):
+            raise ConfigError(f"TrainConfig.stage1_crop_width/height must be multiples of 16 "
+                              f"within the input size {self.input_size}, got {crop}")
 
     def _check_ranges(self) -> None:
         positive = ("batch_size", "stage1_lr_step_epochs")

@@ -399,6 +399,40 @@ def epoch_order(n: int, seed: int, stage: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, stage, epoch, 1 << 20]).permutation(n)
 
 
+#: The stride of each spatial batch entry: image pixels, the 1/8 and the 1/16 grid.
+_CROP_STRIDES = {"image": 1, "scene8": 8, "prox8": 8, "valid8": 8, "inside8": 8,
+                 "prox16": 16, "valid16": 16, "inside16": 16}
+
+
+def crop_batch(batch: dict[str, torch.Tensor], x0_px: int, y0_px: int, width_px: int,
+               height_px: int) -> dict[str, torch.Tensor]:
+    """A geometry batch cropped to ``width_px`` x ``height_px`` input pixels at (x0, y0).
+
+    Offsets and sizes are multiples of 16, so every grid cell of the crop is a cell of the
+    frame with its own targets; K's principal point moves with the crop (stage 1 does not use
+    it, stage 2 would see consistent rays).
+    """
+    if any(v % 16 for v in (x0_px, y0_px, width_px, height_px)):
+        raise ValueError(f"crop ({x0_px}, {y0_px}, {width_px}, {height_px}) px: not on the "
+                         f"1/16 grid")
+    out = dict(batch)
+    for key, stride in _CROP_STRIDES.items():
+        x, y = x0_px // stride, y0_px // stride
+        out[key] = batch[key][..., y:y + height_px // stride, x:x + width_px // stride]
+    K = batch["K"].clone()
+    K[..., 0, 2] -= x0_px
+    K[..., 1, 2] -= y0_px
+    out["K"] = K
+    return out
+
+
+def crop_offset(width_px: int, height_px: int, crop: tuple[int, int],
+                rng: np.random.Generator) -> tuple[int, int]:
+    """A uniformly drawn (x0, y0) on the 1/16 grid of a ``crop`` (w, h) inside the image."""
+    return tuple(16 * int(rng.integers(0, (full - c) // 16 + 1))   # type: ignore[return-value]
+                 for full, c in ((width_px, crop[0]), (height_px, crop[1])))
+
+
 def collate(samples: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
     """Stack samples into a batch (``index`` becomes a tensor of indices)."""
     out = {k: torch.stack([s[k] for s in samples]) for k in samples[0] if k != "index"}

@@ -60,6 +60,8 @@ from structpose_ros.training.dataset import (
     SceneStatistics,
     TrainingData,
     collate,
+    crop_batch,
+    crop_offset,
     epoch_order,
 )
 from structpose_ros.training.distributed import (
@@ -100,14 +102,20 @@ def set_batchnorm_eval(net: torch.nn.Module) -> int:
 
 
 def lr_factor(schedule: str, progress: float, epoch: int, config: TrainConfig,
-              epochs: int) -> float:
+              epochs: int, warmup: float = 0.0) -> float:
     """Learning-rate multiplier at ``progress`` in [0, 1] of a stage (``epoch`` 0-based).
 
     ``step`` decays by ``stage1_lr_step_epochs`` / ``stage1_lr_gamma`` on the epoch count
     (on ``progress * epochs`` when a time budget drives the progress), ``cosine`` from 1 to
-    ``cosine_floor``.
+    ``cosine_floor``. With ``warmup`` (a share of the stage), the factor first rises
+    linearly from ``cosine_floor`` to 1 and the schedule runs over the rest of the stage.
     """
     progress = min(max(progress, 0.0), 1.0)
+    if warmup > 0:
+        floor = config.cosine_floor
+        if progress < warmup:
+            return floor + (1.0 - floor) * progress / warmup
+        progress = (progress - warmup) / (1.0 - warmup)
     if schedule == "constant":
         return 1.0
     if schedule == "step":
@@ -537,11 +545,14 @@ class Trainer:
                 progress = (epoch + k / steps_per_epoch) / max(epochs, 1)
                 if budget:
                     progress = max(progress, elapsed[stage] / budget)
-                factor = lr_factor(schedule, progress, epoch, cfg, epochs)
+                factor = lr_factor(schedule, progress, epoch, cfg, epochs,
+                                   cfg.stage1_warmup if stage == 1 else 0.0)
                 for group in opt.param_groups:
                     group["lr"] = group["base_lr"] * factor
                 lr = opt.param_groups[0]["lr"]
                 batch = {key: v.to(self.device) for key, v in batch.items()}
+                if stage == 1 and progress < cfg.stage1_crop_share:
+                    batch = self._crop(batch, epoch, k)
                 row = self._mean_row(self.step(model, net, opt, stage, batch))
                 now = time.perf_counter()   # the budget counts loading and bookkeeping too
                 dt, t_last = now - t_last, now
@@ -582,6 +593,15 @@ class Trainer:
         if epochs == 0 or start >= epochs:
             epochs_run[stage] = epoch
             self._save_epoch(net, opt, stage, epoch, True, elapsed, epochs_run)
+
+    def _crop(self, batch: dict[str, torch.Tensor], epoch: int, k: int
+              ) -> dict[str, torch.Tensor]:
+        """Step ``k`` of ``epoch``'s batch on its crop (``stage1_crop_*``; seeded by the step)."""
+        cfg = self.config
+        crop = (cfg.stage1_crop_width, cfg.stage1_crop_height)
+        rng = np.random.default_rng([cfg.seed, epoch, k, 2 << 20])
+        x0, y0 = crop_offset(*cfg.input_size, crop, rng)
+        return crop_batch(batch, x0, y0, *crop)
 
     def stage_model(self, net: StructPoseNet) -> nn.Module:
         """What :meth:`step` runs forward: ``net``'s stage outputs, under DDP with several ranks."""
