@@ -254,21 +254,22 @@ def run(opts: MappingOptions) -> int:
             _data_for(ref, scene, prepared, opts.progress), scene, far, ref_min, opts, device)
     verdicts = [(name, *claim(runs, reference)) for name, runs in curves.items()]
     separate = "cpu" not in curves
-    profile = "cpu profile" + "".join(f" + {lever}" for lever in opts.train_configs)
+    profile = "cpu profile" + "".join(f" + {lever.name}" for lever in opts.train_configs)
 
     def series(name: str, part: str) -> str:
         return part if len(curves) == 1 else f"{name}: {part}"
 
-    sets = {series(name, part): [(getattr(r, key)["median_position_m"],
-                                  getattr(r, key)["median_rotation_deg"]) for r in runs]
-            for name, runs in curves.items() for part, key in _SETS}
     plot = learning_curve_plot(
-        [r.train_s / 60 for r in next(iter(curves.values()))], sets,
+        {series(name, part): ([r.train_s / 60 for r in runs],
+                              [(getattr(r, key)["median_position_m"],
+                                getattr(r, key)["median_rotation_deg"]) for r in runs])
+         for name, runs in curves.items() for part, key in _SETS},
         out / "learning_curve.png",
-        reference={series(name, part): (getattr(reference, key)["median_position_m"],
-                                        getattr(reference, key)["median_rotation_deg"])
-                   for name in curves for part, key in _SETS} if separate else None,
-        title=f"bench mapping ({profile})")
+        reference={part: (getattr(reference, key)["median_position_m"],
+                          getattr(reference, key)["median_rotation_deg"])
+                   for part, key in _SETS} if separate else None,
+        title=f"bench mapping ({profile}; reference: {reference.label})" if separate
+        else f"bench mapping ({profile})")
     rows = [r for runs in curves.values() for r in runs] + ([reference] if separate else [])
     claims = [f"[{'PASS' if ok else 'FAIL'}] {'' if name == 'cpu' else name + ': '}{sentence}"
               for name, ok, sentence in verdicts]

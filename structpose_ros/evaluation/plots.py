@@ -133,27 +133,35 @@ def example_grid(examples: list[ExampleFrame], path: str | Path,
     return _save(fig, path, dpi=100)
 
 
-def learning_curve_plot(minutes: list[float], sets: dict[str, list[tuple[float, float]]],
+def learning_curve_plot(curves: dict[str, tuple[list[float], list[tuple[float, float]]]],
                         path: str | Path, reference: dict[str, tuple[float, float]] | None = None,
                         title: str = "") -> Path:
     """Median errors against training minutes.
 
-    ``sets``: set name -> (median position m, median rotation deg) per run, in the order of
-    ``minutes``; ``reference``: set name -> the reference run's medians, drawn dashed.
+    ``curves``: curve name -> (training minutes per run, (median position m, median rotation
+    deg) per run); a name ending in ``far`` is drawn dashed, names ``LEVER: SET`` share a
+    colour per lever. ``reference``: set name (e.g.
+    ``near-path``, ``far``) -> the reference run's medians, drawn as grey lines.
     """
     path = Path(path)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for k, (name, medians) in enumerate(sets.items()):
-        colour = f"C{k}"
+    colours: dict[str, str] = {}
+    for name, (minutes, medians) in curves.items():
+        style = "s--" if name.endswith("far") else "o-"
+        lever = name.rsplit(": ", 1)[0] if ": " in name else ""
+        colour = colours.setdefault(lever or name, f"C{len(colours)}")
         for ax, i in ((axes[0], 0), (axes[1], 1)):
-            ax.plot(minutes, [m[i] for m in medians], "o-", color=colour, label=name)
-            if reference and name in reference:
-                ax.axhline(reference[name][i], color=colour, linestyle="--",
-                           label=f"{name}, reference")
+            ax.plot(minutes, [m[i] for m in medians], style, color=colour, label=name)
+    for j, (name, ref) in enumerate((reference or {}).items()):
+        for ax, i in ((axes[0], 0), (axes[1], 1)):
+            ax.axhline(ref[i], color="0.4", linestyle=(":", "-.")[j % 2],
+                       label=f"reference, {name}")
     axes[0].set_ylabel("median position error (m)")
     axes[1].set_ylabel("median rotation error (degrees)")
     for ax in axes:
         ax.set_xlabel("training minutes")
+        ax.set_xlim(0, 1.08 * max((m for minutes, _ in curves.values() for m in minutes),
+                                  default=1.0))
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=8)

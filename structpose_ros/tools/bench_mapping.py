@@ -30,6 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="working folder (scene, runs, curve; default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="scene and training seed")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    parser.add_argument("--step-times", action="store_true",
+                        help="only time geometry steps of the cpu profile under the levers "
+                             "that change a step's cost (channels-last, torch.compile, frozen "
+                             "trunk layers, crops), interleaved against the baseline; minutes")
     parser.add_argument("--quick", action="store_true",
                         help="smoke run: tiny scene, budgets of seconds (numbers mean nothing)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -41,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
 
     from structpose_ros.bench import mapping
 
+    if args.step_times:
+        from structpose_ros.bench import step_times
+
+        return step_times.run()
     try:
         budgets = mapping.parse_budgets(args.budgets)
     except ValueError as err:
