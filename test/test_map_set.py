@@ -171,9 +171,10 @@ def test_evaluate_with_a_map_set_counts_the_right_map_and_its_errors(site, tmp_p
     assert right["map_choice"] == {"answers": {"sure": 3}, "unposed": 0, "expected": "sure",
                                    "right_share": 1.0}
     assert right["median_position_m"] == pytest.approx(alone["median_position_m"], abs=1e-6)
-    # a pose in another map's frame is no pose of the expected map's
-    assert other["map_choice"] == {"answers": {}, "unposed": 3, "expected": "unsure",
+    # a pose in another map's frame is that map's (wrong) answer, no pose of the expected map
+    assert other["map_choice"] == {"answers": {"sure": 3}, "unposed": 0, "expected": "unsure",
                                    "right_share": 0.0}
+    assert other["frames"] == 3 and other["failed"] == 3
     assert wrong["map_choice"]["answers"] == {"sure": 3}
 
     def positions(run):

@@ -106,8 +106,8 @@ class MapSetEstimator:
     area they were recorded in; "" = a map whose scene_to_map is the identity). Every pose,
     whichever map answered, is moved from the maps' shared frame into that scene frame, so a
     wrong choice counts with its real error; a pose in another frame_id than the expected
-    map's counts as no pose. ``map_name`` of the estimate's prediction names the map that
-    answered.
+    map's counts as no pose (but as that map's answer in :func:`answered_map`). ``map_name``
+    of the estimate's prediction names the map that answered.
     """
 
     def __init__(self, maps: MapSet, expected: str = "", measured_depth: bool = False) -> None:
@@ -128,17 +128,22 @@ class MapSetEstimator:
         from dataclasses import replace
 
         pred = self.maps.predict(rgb, K, depth=depth_m if self.measured_depth else None)
-        if self._frame and pred.frame_id != self._frame:   # a pose in another frame: wrong
-            pred = replace(pred, ok=False, pose_cam_to_world=np.full((4, 4), np.nan))
         T = self._to_scene
         pred = replace(pred, pose_cam_to_world=T @ pred.pose_cam_to_world,
                        scene_coords=(pred.scene_coords @ T[:3, :3].T + T[:3, 3]).astype(
                            np.float32))
-        return Estimate(pred.pose_cam_to_world, pred.ok, pred.quality, pred.K_input,
+        # A pose in another frame than the expected map's is no pose of this area (the
+        # prediction keeps its own ``ok``: that map did answer, see answered_map).
+        same_frame = not self._frame or pred.frame_id == self._frame
+        pose = pred.pose_cam_to_world if same_frame else np.full((4, 4), np.nan)
+        return Estimate(pose, pred.ok and same_frame, pred.quality, pred.K_input,
                         prediction_maps(pred), pred)
 
 
 def answered_map(estimate: Estimate) -> str:
-    """The map that answered an estimate of :class:`MapSetEstimator` ("" for other ones)."""
-    return estimate.prediction.map_name if isinstance(estimate.prediction, MapPrediction) \
-        else ""
+    """The map that posed an estimate of :class:`MapSetEstimator`, whatever its frame.
+
+    "" where no map posed the frame, and for other estimators.
+    """
+    pred = estimate.prediction
+    return pred.map_name if isinstance(pred, MapPrediction) and pred.ok else ""

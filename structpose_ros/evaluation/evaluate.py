@@ -160,7 +160,7 @@ def evaluate(estimator: Estimator, source: FrameSource, progress: bool = True,
             row.update(_map_diagnostics(est, frame, size, uniform_weights, depth_acc,
                                         rings))
             material.append(_example(est, frame, size, uniform_weights, pos, rot))
-        if scale is not None and est.prediction is not None:
+        if scale is not None and est.prediction is not None and est.ok:
             row.update(_published_covariance(est, gt, scale, min_quality, cov_frames))
         row.update(_pose_fields("est", est.pose_cam_to_world if est.ok else None))
         row.update(_pose_fields("gt", gt))
@@ -324,10 +324,12 @@ def summarise(result: EvaluationResult, depth_acc: mt.DepthAccumulator | None = 
 def map_choice(rows: list[dict[str, Any]], expected: str) -> dict[str, Any]:
     """How often each map answered with a pose; with ``expected``, the share of frames it did.
 
-    A frame no map posed is no answer (counted as ``unposed``).
+    A frame no map posed is no answer (counted as ``unposed``); a map that posed a frame in
+    another frame than the expected map's answered it (wrongly).
     """
-    answers = Counter(str(r["map"]) for r in rows if r["ok"])
-    out: dict[str, Any] = {"answers": dict(answers), "unposed": sum(not r["ok"] for r in rows),
+    answers = Counter(str(r["map"]) for r in rows if r.get("map"))
+    out: dict[str, Any] = {"answers": dict(answers),
+                           "unposed": sum(not r.get("map") for r in rows),
                            "expected": expected}
     if expected:
         out["right_share"] = answers[expected] / len(rows)
