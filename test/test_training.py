@@ -312,12 +312,13 @@ def test_an_old_flat_config_yaml_still_loads(tmp_path):
     assert tc.from_dict(written) == cfg
     # The flat view (describe, the resume check) keeps the old keys and values; fields added
     # since hold their defaults.
-    defaults = tc.TrainConfig().to_flat_dict()
-    assert cfg.to_flat_dict() == yaml.safe_load(OLD_FLAT_CONFIG_YAML) | {
-        k: v for k, v in cfg.to_flat_dict().items()
-        if k in ("scene_channels", "decoder_mid16", "decoder_mid8", "depth_head16_channels",
-                 "depth_head8_channels", "weight_channels")} | {
-        k: defaults[k] for k in ("jitter_white_balance", "jitter_gamma", "init_from")}
+    defaults, old, flat = (tc.TrainConfig().to_flat_dict(),
+                           yaml.safe_load(OLD_FLAT_CONFIG_YAML), cfg.to_flat_dict())
+    sizes = ("scene_channels", "decoder_mid16", "decoder_mid8", "depth_head16_channels",
+             "depth_head8_channels", "weight_channels")
+    assert {k: flat[k] for k in old} == old
+    assert {k: v for k, v in flat.items() if k not in old and k not in sizes} == {
+        k: defaults[k] for k in flat if k not in old and k not in sizes}
     assert "  input_width = 64" in cfg.describe() and "  solver = 'robust'" in cfg.describe()
 
 
