@@ -421,9 +421,7 @@ def _fixed_batch_loss(net, data, cfg):
     batch = collate([GeometryDataset(data, cfg, augment=False)[i] for i in range(len(data))])
     net.train()
     with torch.no_grad():
-        l2, l3, l4 = net.encode(batch["image"])
-        d16, d8 = net.decode(l2, l3, l4)
-        return geometry_loss(*net.heads(l2, d16, d8), batch).total.item()
+        return geometry_loss(*net.maps(batch["image"]), batch).total.item()
 
 
 def test_a_few_training_steps_lower_the_geometry_loss(scene, tmp_path):

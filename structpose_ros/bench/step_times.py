@@ -83,12 +83,7 @@ def _variant(name: str, width: int, height: int, batch_size: int, seed: int,
         net = net.to(memory_format=torch.channels_last)
         batch["image"] = batch["image"].contiguous(memory_format=torch.channels_last)
 
-    def forward(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        l2, l3, l4 = net.encode(image)
-        d16, d8 = net.decode(l2, l3, l4)
-        return net.heads(l2, d16, d8)
-
-    run = torch.compile(forward) if compiled else forward
+    run = torch.compile(net.maps) if compiled else net.maps
 
     def step() -> None:
         loss = geometry_loss(*run(batch["image"]), batch)

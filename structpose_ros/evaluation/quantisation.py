@@ -44,7 +44,8 @@ def calibration_and_search_frames(source: FrameSource, calibration: int, search:
         frames = list(itertools.islice(source, calibration + search))
         return frames[:calibration], frames[calibration:]
     first = even_picks(len(source), calibration)
-    rest = [i for i in range(len(source)) if i not in set(first)]
+    taken = set(first)
+    rest = [i for i in range(len(source)) if i not in taken]
     second = [rest[i] for i in even_picks(len(rest), search)]
     return [source.get(i) for i in first], [source.get(i) for i in second]
 

@@ -202,11 +202,15 @@ class StructPoseNet(nn.Module):
         """
         return torch.sigmoid(self.weight_net(torch.cat([scene_centred, cam_coords], dim=1)))
 
-    def network(self, image: torch.Tensor, K_input: torch.Tensor) -> NetworkOutput:
-        """All network outputs (no alignment): the part that can be exported as one graph."""
+    def maps(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The heads' maps of an image batch: what the geometry stage trains (:meth:`heads`)."""
         l2, l3, l4 = self.encode(image)
         d16, d8 = self.decode(l2, l3, l4)
-        return self.from_maps(*self.heads(l2, d16, d8), K_input)
+        return self.heads(l2, d16, d8)
+
+    def network(self, image: torch.Tensor, K_input: torch.Tensor) -> NetworkOutput:
+        """All network outputs (no alignment): the part that can be exported as one graph."""
+        return self.from_maps(*self.maps(image), K_input)
 
     def from_maps(self, scene_centred: torch.Tensor, prox: torch.Tensor,
                   prox_half: torch.Tensor, K_input: torch.Tensor) -> NetworkOutput:

@@ -214,9 +214,7 @@ class _StageForward(nn.Module):
                 ) -> tuple[torch.Tensor, ...]:
         """The stage's outputs for an image batch (see the class docstring)."""
         if stage == 1:
-            l2, l3, l4 = self.net.encode(image)
-            d16, d8 = self.net.decode(l2, l3, l4)
-            return self.net.heads(l2, d16, d8)
+            return self.net.maps(image)
         out = self.net.network(image, K)
         return out.scene_coords, out.proximity, out.depth, out.cam_coords, out.weights
 
