@@ -164,6 +164,11 @@ def test_make_scene_command_writes_a_readable_scene(tmp_path: Path,
     assert len(SevenScenesScene(out, "all")) == 3
     with pytest.raises(SystemExit, match="not empty"):
         cli.main(args)
+    assert cli.main([*args, "--force", "--validation-sequences", "1"]) == 0
+    assert "wrote 4 frames" in capsys.readouterr().out
+    assert len(SevenScenesScene(out, "validation")) == 1
+    with pytest.raises(SystemExit, match="--validation-sequences must be >= 0, got -1"):
+        cli.main([*args, "--force", "--validation-sequences", "-1"])
 
 
 def test_validation_sequence_is_displaced_like_the_test_sequence_but_not_it(tmp_path: Path

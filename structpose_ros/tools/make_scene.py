@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames in each test sequence")
     parser.add_argument("--train-sequences", type=int, default=d.train_sequences)
     parser.add_argument("--test-sequences", type=int, default=d.test_sequences)
+    parser.add_argument("--validation-sequences", type=int, default=d.validation_sequences,
+                        help="far validation sequences (ValidationSplit.txt), displaced and "
+                             "turned like the test ones: for choices, never the test frames")
     parser.add_argument("--test-offset-m", type=float, default=d.test_offset_m,
                         help="distance of test paths from the training routes (metres)")
     parser.add_argument("--test-offset-deg", type=float, default=d.test_offset_deg,
@@ -50,8 +53,10 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, name) < 1:
             raise SystemExit(f"make-scene: --{name.replace('_', '-')} must be >= 1, "
                              f"got {getattr(args, name)}")
-    if args.test_sequences < 0:
-        raise SystemExit(f"make-scene: --test-sequences must be >= 0, got {args.test_sequences}")
+    for name in ("test_sequences", "validation_sequences"):
+        if getattr(args, name) < 0:
+            raise SystemExit(f"make-scene: --{name.replace('_', '-')} must be >= 0, "
+                             f"got {getattr(args, name)}")
     if args.out.exists() and any(args.out.iterdir()) and not args.force:
         raise SystemExit(f"make-scene: {args.out} is not empty (use --force to write into it)")
     change = tuple(c.strip() for c in args.change.split(",") if c.strip())
@@ -60,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
                                  test_frames=args.test_frames,
                                  train_sequences=args.train_sequences,
                                  test_sequences=args.test_sequences,
+                                 validation_sequences=args.validation_sequences,
                                  test_offset_m=args.test_offset_m,
                                  test_offset_deg=args.test_offset_deg, change=change)
     except ValueError as err:
