@@ -42,13 +42,14 @@ def _module_temp_folders_removed(request, tmp_path_factory):
 
 
 def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int = 0,
-                    weight_bias: float | None = None) -> Path:
+                    weight_bias: float | None = None, extra: dict | None = None) -> Path:
     """Save an untrained (seeded) network as a checkpoint: real file, real loader.
 
     Stored as model.pt is (large tensors in float16, ~46 MB instead of ~91 MB: the suite's
     three workers hold several at once on CI machines with little disk). ``weight_bias``
     sets the weighting CNN's output bias: +5 trusts every cell (weights ~1), -5 almost none
-    (~0.007), so of two such maps the first has the higher quality on any frame.
+    (~0.007), so of two such maps the first has the higher quality on any frame. ``extra``
+    goes into the checkpoint's ``extra`` beside a note.
     """
     import numpy as np
     import torch
@@ -67,7 +68,7 @@ def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int =
             net.weight_net[-1].bias.fill_(weight_bias)
     K = resize_intrinsics(np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]]),
                           (640, 480), (width, height))
-    return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test"},
+    return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test", **(extra or {})},
                            half=True)
 
 
@@ -80,10 +81,12 @@ def make_map_site(root: Path, broken: bool = False) -> Path:
 
     ``unsure`` (weights ~0.007, in the default frame), with ``broken`` a map ``gone`` whose
     checkpoint is missing, and ``sure`` (weights ~1, in ``map_floor2`` at
-    :data:`MAP_SITE_OFFSET`), which has the higher quality on any frame.
+    :data:`MAP_SITE_OFFSET`, calibrated covariance factors stored), which has the higher
+    quality on any frame.
     """
     root.mkdir(parents=True, exist_ok=True)
-    make_checkpoint(root / "sure.pt", weight_bias=5.0)
+    make_checkpoint(root / "sure.pt", weight_bias=5.0,
+                    extra={"covariance_scale": {"robust": {"position": 2.0, "rotation": 3.0}}})
     make_checkpoint(root / "unsure.pt", weight_bias=-5.0)
     (root / "site.yaml").write_text(
         "maps:\n  - {name: unsure, model: unsure.pt}\n"

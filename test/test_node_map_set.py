@@ -1,7 +1,8 @@
 """The relocalize node with a map set, over real DDS.
 
 The map with the highest quality answers in its frame and is named; the hint restricts the
-maps; a broken map is named and left out while the others keep working.
+maps; a broken map is named and left out while the others keep working; /diagnostics gives
+each map's covariance factors where they differ.
 """
 
 import time
@@ -49,6 +50,10 @@ def test_the_surest_map_answers_in_its_frame_the_hint_switches_and_a_broken_map_
                             @ sure.predict(rgb, K).pose_cam_to_world)
         diag = client.wait_diagnostics(lambda d: d.get("map") == "sure", 5)
         assert diag["maps"] == "unsure, sure" and "'gone'" in diag["maps_broken"]
+        assert diag["covariance_scale"].startswith("unsure: position") and \
+            "; sure: position 2 (checkpoint, robust), rotation 3 (checkpoint, robust)" in \
+            diag["covariance_scale"], diag["covariance_scale"]
+        assert ";" not in diag["precision"]   # the maps agree: one value
         assert diag["published_map_sure"] == "1"
 
         assert _set(client, "map_hint", "unsure").successful

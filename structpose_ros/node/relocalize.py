@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -119,7 +120,7 @@ class Relocalization:
         self.config.require_model()
         self.log.info(f"config: {self.config}")
         self.config.require_map_options()
-        #: The first map's model with a map set (its device, precision, camera stand for all).
+        #: The first map's model with a map set (its device and camera stand for all).
         self.relocalizer: Relocalizer
         #: The map set when model_path names one (else None: one model).
         self.maps: MapSet | None
@@ -165,7 +166,17 @@ class Relocalization:
         scale, self.cov_source = scale_of(self.relocalizer)
         if self.maps is not None:
             self.maps.set_covariance_scales(lambda model: scale_of(model)[0])
+            self.cov_source = self._per_map(lambda model: scale_of(model)[1])
         return config.processor_config(scale, self.relocalizer.camera)
+
+    def _per_map(self, value_of: Callable[[Relocalizer], str]) -> str:
+        """``value_of`` the model; of each map (``name: value; ...``) where a set's differ."""
+        if self.maps is None:
+            return value_of(self.relocalizer)
+        values = {m.name: value_of(m.relocalizer) for m in self.maps.maps}
+        if len(set(values.values())) == 1:
+            return next(iter(values.values()))
+        return "; ".join(f"{name}: {v}" for name, v in values.items())
 
     # -- stages ----------------------------------------------------------------------------
     def activate(self) -> None:
@@ -184,7 +195,7 @@ class Relocalization:
         topics = {k: s.topic_name for k, s in self.intake.subs.items()}
         self.log.info(
             f"{READY_TEXT}: model {config.model_path} ({w}x{h} input) on "
-            f"{self.relocalizer.device} in {self.relocalizer.precision}; images from "
+            f"{self.relocalizer.device} in {self._per_map(lambda m: m.precision)}; images from "
             f"{topics['image']}, camera info from {topics['camera_info']} ({config.qos})"
             + (f", depth from {topics['depth']}" if "depth" in topics else "")
             + f"; poses on {self.outputs.pose.topic_name} in frame "
@@ -373,7 +384,7 @@ class Relocalization:
         values.update({
             "debug_frames_published": str(self.outputs.debug_published),
             "device": str(self.relocalizer.device),
-            "precision": self.relocalizer.precision,
+            "precision": self._per_map(lambda m: m.precision),
             "model_path": self.config.model_path,
             "covariance_scale": self.cov_source,
             "camera_contract": contract or "ok",
