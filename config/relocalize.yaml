@@ -120,7 +120,8 @@
     initial_pose_disagreement_deg: 15.0
     # The robot's own estimate of its base pose in map_frame
     # (geometry_msgs/PoseWithCovarianceStamped; AMCL's /amcl_pose), read by the automatic mode;
-    # one older than 10 s counts as none. (read-only)
+    # one older than 10 s counts as none, and so does one in another frame than the pose's (a
+    # map set's other map; an empty frame_id is map_frame). (read-only)
     robot_pose_topic: /amcl_pose
     # Consistency gate on ~/pose and ~/pose_with_covariance: off = every pose that passes
     # min_quality is published; consecutive = published when the last k poses agree with each

@@ -68,8 +68,8 @@ def make_checkpoint(path: Path, width: int = 160, height: int = 120, seed: int =
             net.weight_net[-1].bias.fill_(weight_bias)
     K = resize_intrinsics(np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]]),
                           (640, 480), (width, height))
-    return save_checkpoint(path, net, CameraModel(K, width, height), extra={"note": "test", **(extra or {})},
-                           half=True)
+    return save_checkpoint(path, net, CameraModel(K, width, height),
+                           extra={"note": "test", **(extra or {})}, half=True)
 
 
 #: The second map's scene frame in its own frame ``map_floor2`` (x y z qx qy qz qw).

@@ -69,17 +69,22 @@ def test_gate_refuses_bad_settings():
         GateConfig("odom", position_m=0.0)
 
 
-def test_automatic_initial_pose_rule_period_quality_and_disagreement():
+def test_automatic_initial_pose_rule_period_quality_and_disagreement_in_the_same_frame():
     rule = AutoInitialPose(period_s=30, min_quality=0.3, disagreement_m=0.5,
                            disagreement_deg=15, estimate_max_age_s=10)
     here = pose(1.0)
-    assert auto_refusal(rule, 100.0, None, 0.5, here, None) == ""
-    assert "period" in auto_refusal(rule, 100.0, 80.0, 0.5, here, None)
-    assert "quality" in auto_refusal(rule, 100.0, None, 0.2, here, None)
-    assert "agrees" in auto_refusal(rule, 100.0, None, 0.5, here, (99.0, pose(1.2)))
-    assert auto_refusal(rule, 100.0, None, 0.5, here, (99.0, pose(2.0))) == ""
-    assert auto_refusal(rule, 100.0, None, 0.5, here, (99.0, pose(1.0, 20))) == ""
-    assert auto_refusal(rule, 100.0, None, 0.5, here, (80.0, pose(1.0))) == ""  # stale
+    assert auto_refusal(rule, 100.0, None, 0.5, here, "map", None) == ""
+    assert "period" in auto_refusal(rule, 100.0, 80.0, 0.5, here, "map", None)
+    assert "quality" in auto_refusal(rule, 100.0, None, 0.2, here, "map", None)
+    assert "agrees" in auto_refusal(rule, 100.0, None, 0.5, here, "map", (99.0, pose(1.2), "map"))
+    assert auto_refusal(rule, 100.0, None, 0.5, here, "map", (99.0, pose(2.0), "map")) == ""
+    assert auto_refusal(rule, 100.0, None, 0.5, here, "map", (99.0, pose(1.0, 20), "map")) == ""
+    stale = (80.0, pose(1.0), "map")
+    assert auto_refusal(rule, 100.0, None, 0.5, here, "map", stale) == ""
+    # an estimate in another map's frame (a map set) says nothing about this one
+    assert auto_refusal(rule, 100.0, None, 0.5, here, "map_b", (99.0, pose(1.0), "map_a")) == ""
+    assert "agrees" in auto_refusal(rule, 100.0, None, 0.5, here, "map_b",
+                                    (99.0, pose(1.0), "map_b"))
 
 
 def test_trigger_requests_are_fulfilled_only_by_frames_that_arrive_after_the_call():

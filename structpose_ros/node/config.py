@@ -309,7 +309,9 @@ class NodeConfig:
     robot_pose_topic: str = param("/amcl_pose", _topic,
         "The robot's own estimate of its base pose "
         "in map_frame (geometry_msgs/PoseWithCovarianceStamped; AMCL's /amcl_pose), "
-        "read by the automatic mode; one older than 10 s counts as none.", read_only=True)
+        "read by the automatic mode; one older than 10 s counts as none, and so does one "
+        "in another frame than the pose's (a map set's other map; an empty frame_id is "
+        "map_frame).", read_only=True)
     gate: str = param(GateConfig.mode, _choice(GATE_MODES),
         "Consistency gate on ~/pose and ~/pose_with_covariance: "
         + "; ".join(f"{k} = {v}" for k, v in GATE_MODES.items())

@@ -96,20 +96,23 @@ class AutoInitialPose:
 
 
 def auto_refusal(rule: AutoInitialPose, now: float, last_published: float | None,
-                 quality: float, base_in_map: np.ndarray,
-                 estimate: tuple[float, np.ndarray] | None) -> str:
+                 quality: float, base_in_map: np.ndarray, frame_id: str,
+                 estimate: tuple[float, np.ndarray, str] | None) -> str:
     """Why the automatic mode does not publish this pose now ("" when it does).
 
-    ``estimate``: (arrival time, base-in-map pose) of the robot's latest own estimate, or
-    None; one older than ``estimate_max_age_s`` counts as none (the robot does not know
-    where it is, so the pose is published).
+    ``base_in_map`` is in ``frame_id`` (with a map set: the answering map's frame).
+    ``estimate``: (arrival time, base pose, its frame) of the robot's latest own estimate,
+    or None; one older than ``estimate_max_age_s`` counts as none (the robot does not know
+    where it is, so the pose is published), and so does one in another frame (the robot
+    believes itself in another map than the one that recognised the frame).
     """
     if last_published is not None and now - last_published < rule.period_s:
         return f"last automatic initial pose {now - last_published:.1f} s ago " \
                f"(period {rule.period_s:g} s)"
     if quality < rule.min_quality:
         return f"quality {quality:.3f} below initial_pose_min_quality {rule.min_quality:g}"
-    if estimate is not None and now - estimate[0] <= rule.estimate_max_age_s:
+    if estimate is not None and now - estimate[0] <= rule.estimate_max_age_s \
+            and estimate[2] == frame_id:
         dp, dr = pose_difference(estimate[1], base_in_map)
         if dp <= rule.disagreement_m and dr <= rule.disagreement_deg:
             return f"agrees with the robot's estimate ({dp:.2f} m, {dr:.1f} deg)"

@@ -56,7 +56,8 @@ class Intake:
         self.depths: StampedStore[ColourMsg] = StampedStore()
         self.odoms: StampedStore[np.ndarray] = StampedStore(100)
         #: (arrival, base-in-map pose) of the robot's own latest estimate.
-        self.robot_pose: tuple[float, np.ndarray] | None = None
+        #: The robot's latest own estimate: (arrival, base pose, its frame; empty: map_frame).
+        self.robot_pose: tuple[float, np.ndarray, str] | None = None
         self.subs: dict[str, Subscription] = {}
 
     def subscribe(self) -> None:
@@ -166,6 +167,7 @@ class Intake:
 
     def _on_robot_pose(self, msg: PoseWithCovarianceStamped) -> None:
         try:
-            self.robot_pose = (time.monotonic(), pose_matrix(msg.pose.pose))
+            self.robot_pose = (time.monotonic(), pose_matrix(msg.pose.pose),
+                               msg.header.frame_id or self.config.map_frame)
         except ValueError:
             self.stats.count("robot_pose_rejected")

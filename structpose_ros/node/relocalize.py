@@ -348,7 +348,7 @@ class Relocalization:
         if config.initial_pose_auto:
             now = time.monotonic()
             if not auto_refusal(config.auto_initial_pose(), now, self.last_auto, pose.quality,
-                                pose.base_in_map, self.intake.robot_pose):
+                                pose.base_in_map, frame, self.intake.robot_pose):
                 self.last_auto = now
                 self._publish_initial_pose(pose, stamp_ns, "auto", frame)
 
