@@ -55,7 +55,6 @@ class Intake:
         self.waiting: deque[tuple[ColourMsg, float]] = deque()
         self.depths: StampedStore[ColourMsg] = StampedStore()
         self.odoms: StampedStore[np.ndarray] = StampedStore(100)
-        #: (arrival, base-in-map pose) of the robot's own latest estimate.
         #: The robot's latest own estimate: (arrival, base pose, its frame; empty: map_frame).
         self.robot_pose: tuple[float, np.ndarray, str] | None = None
         self.subs: dict[str, Subscription] = {}
