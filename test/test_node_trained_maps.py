@@ -40,25 +40,21 @@ def site(tmp_path_factory):
         scene = write_tiny_scene(root / name, train_frames=8, test_frames=1, seed=seed)
         data = TrainingData(FrameSource(scene, SourceConfig(split="train")), config.input_size,
                             progress=False)
-        result = Trainer(config, data, root / f"{name}_run", progress=False,
-                         log=lambda _m: None).run()
-        (root / f"{name}.pt").write_bytes(result.model_path.read_bytes())
+        Trainer(config, data, root / f"{name}_run", progress=False, log=lambda _m: None).run()
     (root / "site.yaml").write_text(
-        "maps:\n  - {name: room_a, model: room_a.pt, frame_id: map_a}\n"
+        "maps:\n  - {name: room_a, model: room_a_run/model.pt, frame_id: map_a}\n"
         "  - {name: gone, model: missing.pt}\n"
-        f"  - {{name: room_b, model: room_b.pt, frame_id: map_b, scene_to_map: "
+        f"  - {{name: room_b, model: room_b_run/model.pt, frame_id: map_b, scene_to_map: "
         f"{MAP_SITE_OFFSET}}}\n")
     return root
 
 
-def _frames(site, room):
-    scene = SevenScenesScene(site / room, "train")
-    return [scene[i] for i in (0, 3, 6)]
-
-
 def test_each_rooms_frames_are_answered_by_its_map_in_its_frame_and_a_hint_keeps_the_other_out(
         tmp_path, site):
-    maps = {room: Relocalizer(site / f"{room}.pt", "cpu", log=lambda _m: None) for room in ROOMS}
+    maps = {room: Relocalizer(site / f"{room}_run" / "model.pt", "cpu", log=lambda _m: None)
+            for room in ROOMS}
+    scenes = {room: SevenScenesScene(site / room, "train") for room in ROOMS}
+    frames = {room: [scenes[room][i] for i in (0, 3, 6)] for room in ROOMS}
     to_map = {"room_a": np.eye(4), "room_b": transform_from_list(MAP_SITE_OFFSET)}
     frame_of = {"room_a": "map_a", "room_b": "map_b"}
     proc, ns = start_node(tmp_path, site / "site.yaml", "trained_maps", min_quality=0.05)
@@ -68,7 +64,7 @@ def test_each_rooms_frames_are_answered_by_its_map_in_its_frame_and_a_hint_keeps
         assert "map 'gone'" in proc.output and "missing.pt" in proc.output
         for room in ROOMS:
             other = next(r for r in ROOMS if r != room)
-            for fr in _frames(site, room):
+            for fr in frames[room]:
                 stamp += 10**9
                 right, wrong = (maps[r].predict(fr.rgb, fr.K) for r in (room, other))
                 assert right.quality > 10 * wrong.quality, (room, right.quality, wrong.quality)
@@ -88,12 +84,12 @@ def test_each_rooms_frames_are_answered_by_its_map_in_its_frame_and_a_hint_keeps
 
         # The hint: only room B's map may answer; on room A's frame it is far too unsure.
         assert _set(client, "map_hint", "room_b").successful
-        fr = _frames(site, "room_a")[0]
+        fr = frames["room_a"][0]
         client.send_frame(fr.rgb, fr.K, stamp + 10**9, "cam_optical")
         diag = client.wait_diagnostics(lambda d: d.get("frames_low_quality") == "1", 10)
         assert diag["frames_low_quality"] == "1" and diag["maps_answering"] == "room_b", diag
         assert client.wait_stamp("pose", stamp + 10**9, 1) is None
-        fr = _frames(site, "room_b")[0]
+        fr = frames["room_b"][0]
         pose, _ = send_and_receive(client, fr.rgb, fr.K, stamp + 2 * 10**9)
         assert pose.header.frame_id == "map_b"
         assert proc.alive()
