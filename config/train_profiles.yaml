@@ -20,6 +20,7 @@ paper:
     - 128
     - 512
     padding_mode: zeros
+    input_normalisation: imagenet
   seed: 0
   batch_size: 4
   workers: 0
@@ -87,6 +88,7 @@ cpu:
     - 128
     - 512
     padding_mode: zeros
+    input_normalisation: imagenet
   seed: 0
   batch_size: 8
   workers: 0
@@ -154,6 +156,7 @@ demo:
     - 128
     - 512
     padding_mode: zeros
+    input_normalisation: imagenet
   seed: 0
   batch_size: 8
   workers: 0

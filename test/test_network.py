@@ -79,6 +79,37 @@ def test_reflect_padding_changes_only_the_border_and_survives_a_checkpoint(tmp_p
         ModelConfig(padding_mode="circular")
 
 
+def test_log_channel_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_black_borders(
+        tmp_path):
+    from structpose_ros.core.camera import CameraModel
+    from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    net = StructPoseNet(ModelConfig(160, 120, input_normalisation="log_channel")).eval()
+    image = torch.rand(1, 3, 120, 160) * 0.5 + 0.2     # nothing clips, nothing at the floor
+    gains = torch.tensor([1.2, 0.9, 0.75]).view(1, 3, 1, 1)      # warm light, a stop darker
+    relit = gains * image ** 1.6                                    # and another tone curve
+    K = torch.tensor([[[131.0, 0, 79.5], [0, 131.0, 59.5], [0, 0, 1]]])
+    with torch.no_grad():
+        a, b = net(image, K), net(relit, K)
+    assert torch.allclose(a.scene_coords, b.scene_coords, atol=1e-4)
+    assert torch.allclose(a.R, b.R, atol=1e-4) and torch.allclose(a.t, b.t, atol=1e-4)
+    x = net.normalise(image)
+    assert torch.allclose(x.mean(dim=(2, 3)), torch.zeros(1, 3), atol=1e-5)
+    assert torch.allclose(x.std(dim=(2, 3), correction=0), torch.ones(1, 3), atol=1e-4)
+    bordered = image.clone()
+    bordered[..., :24] = 0.0                                      # a shift's black border
+    assert torch.allclose(net.normalise(bordered)[..., 24:], net.normalise(image[..., 24:]),
+                          atol=1e-5)
+    imagenet = StructPoseNet(ModelConfig(160, 120)).eval()
+    assert not torch.allclose(imagenet.normalise(image), imagenet.normalise(relit), atol=0.1)
+    camera = CameraModel(K=K[0].double().numpy(), width=160, height=120)
+    path = save_checkpoint(tmp_path / "log.pt", net, camera)
+    assert load_checkpoint(path).build_network().config.input_normalisation == "log_channel"
+    with pytest.raises(ValueError, match="input_normalisation"):
+        ModelConfig(input_normalisation="greyworld")
+
+
 def test_the_trunk_is_torchvision_resnet34_parameter_for_parameter_and_seed_for_seed():
     torchvision = pytest.importorskip("torchvision")
     from structpose_ros.model.resnet import ResNet34Trunk

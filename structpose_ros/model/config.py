@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 PADDING_MODES = ("zeros", "reflect")
+#: How the network normalises its input image (:meth:`StructPoseNet.normalise`).
+INPUT_NORMALISATIONS = ("imagenet", "log_channel")
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,11 @@ class ModelConfig:
     #: How every padded convolution pads: ``zeros`` (torchvision's) or ``reflect`` (the
     #: border cells see mirrored image content instead of a black frame).
     padding_mode: str = "zeros"
+    #: How the input image is normalised: ``imagenet`` (the fixed ImageNet mean and
+    #: deviation, torchvision's) or ``log_channel`` (each image's log intensities centred
+    #: and scaled per channel: the input no longer changes with a gain or a tone curve
+    #: I' = a_c I^g per channel, i.e. exposure, white balance and gamma, up to clipping).
+    input_normalisation: str = "imagenet"
 
     def __post_init__(self) -> None:
         for name in ("input_width", "input_height"):
@@ -48,6 +55,9 @@ class ModelConfig:
         if self.padding_mode not in PADDING_MODES:
             raise ValueError(f"ModelConfig.padding_mode must be one of {PADDING_MODES}, got "
                              f"{self.padding_mode!r}")
+        if self.input_normalisation not in INPUT_NORMALISATIONS:
+            raise ValueError(f"ModelConfig.input_normalisation must be one of "
+                             f"{INPUT_NORMALISATIONS}, got {self.input_normalisation!r}")
         if len(self.weight_channels) != 3:
             raise ValueError("ModelConfig.weight_channels needs 3 entries, "
                              f"got {self.weight_channels!r}")

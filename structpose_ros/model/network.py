@@ -27,6 +27,12 @@ STRIDE = 8
 PROXIMITY_MIN = 1e-4
 
 
+#: ``log_channel`` normalisation: intensities below this (of 1) count as this (dark pixels'
+#: noise stays bounded), and a channel's log deviation counts as at least this.
+LOG_FLOOR = 1.0 / 64.0
+LOG_MIN_STD = 0.05
+
+
 def proximity_to_depth(p: torch.Tensor, mean_depth: float | torch.Tensor) -> torch.Tensor:
     """Depth (metres) from proximity p = a / (d + a) (CodeSLAM): d = a (1 - p) / p."""
     p = p.clamp(PROXIMITY_MIN, 1.0)
@@ -172,8 +178,22 @@ class StructPoseNet(nn.Module):
 
     # -- stages ----------------------------------------------------------------------------
     def normalise(self, image: torch.Tensor) -> torch.Tensor:
-        """An RGB image batch in [0, 1] with the ImageNet mean and deviation taken out."""
-        return (image - self.pixel_mean) / self.pixel_std
+        """The network's input from an RGB image batch in [0, 1] (``input_normalisation``).
+
+        ``imagenet``: the ImageNet mean and deviation taken out. ``log_channel``: per image
+        and channel, log(max(I, LOG_FLOOR)) less its mean, over its deviation (at least
+        LOG_MIN_STD), both over the pixels that are not black in every channel (the borders a
+        shift or a novel view fills in): the same input for a_c * I^g, any a_c > 0, g > 0.
+        """
+        if self.config.input_normalisation == "imagenet":
+            return (image - self.pixel_mean) / self.pixel_std
+        image = image.float()
+        log = image.clamp_min(LOG_FLOOR).log()
+        seen = (image.amax(dim=1, keepdim=True) > 0).float()
+        count = seen.sum(dim=(2, 3), keepdim=True).clamp_min(1.0)
+        mean = (log * seen).sum(dim=(2, 3), keepdim=True) / count
+        var = ((log - mean).square() * seen).sum(dim=(2, 3), keepdim=True) / count
+        return (log - mean) / var.sqrt().clamp_min(LOG_MIN_STD)
 
     def encode(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """ResNet-34 features at 1/8, 1/16, 1/32 of an RGB image batch in [0, 1]."""
