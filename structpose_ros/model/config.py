@@ -52,12 +52,11 @@ class ModelConfig:
                                  f"got {value!r}")
         if self.scene_kernel % 2 != 1:
             raise ValueError(f"ModelConfig.scene_kernel must be odd, got {self.scene_kernel}")
-        if self.padding_mode not in PADDING_MODES:
-            raise ValueError(f"ModelConfig.padding_mode must be one of {PADDING_MODES}, got "
-                             f"{self.padding_mode!r}")
-        if self.input_normalisation not in INPUT_NORMALISATIONS:
-            raise ValueError(f"ModelConfig.input_normalisation must be one of "
-                             f"{INPUT_NORMALISATIONS}, got {self.input_normalisation!r}")
+        for name, choices in (("padding_mode", PADDING_MODES),
+                              ("input_normalisation", INPUT_NORMALISATIONS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"ModelConfig.{name} must be one of {choices}, got "
+                                 f"{getattr(self, name)!r}")
         if len(self.weight_channels) != 3:
             raise ValueError("ModelConfig.weight_channels needs 3 entries, "
                              f"got {self.weight_channels!r}")
