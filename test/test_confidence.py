@@ -80,3 +80,32 @@ def test_checkpoints_without_a_chosen_solver_run_the_robust_solver(tmp_path):
     update_extra(path, {"solver_selection": {"rule": "test"}})
     assert checkpoint_solver(load_checkpoint(path)) == KABSCH
     assert Relocalizer(path, device="cpu").solver == KABSCH
+
+
+def test_the_halves_gap_is_the_gap_between_kabsch_on_the_two_checkerboard_halves():
+    import torch
+
+    from structpose_ros.core.geometry import rotation_error_deg
+    from structpose_ros.model.confidence import confidence_features
+    from structpose_ros.model.kabsch import weighted_kabsch
+
+    rng = np.random.default_rng(3)
+    h, w = 6, 8
+    cam = torch.from_numpy(rng.normal(size=(h * w, 3)) + [0, 0, 3])
+    angle = 0.3
+    R = np.array([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0],
+                  [0, 0, 1]])
+    scene = cam @ torch.from_numpy(R).T + torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    scene = scene + torch.from_numpy(rng.normal(scale=0.05, size=(h * w, 3)))
+    weights = torch.from_numpy(rng.uniform(0.2, 1.0, h * w))
+    depth = np.full((h, w), 3.0)
+    figures = confidence_features(cam, scene, weights, KABSCH, weights, R, np.zeros(3), depth,
+                                  depth[::2, ::2])
+    board = torch.from_numpy(((np.arange(h)[:, None] + np.arange(w)) % 2 == 0).ravel())
+    (R1, t1, _), (R2, t2, _) = (weighted_kabsch(cam[None], scene[None], (weights * m)[None])
+                                for m in (board, ~board))
+    gap_m = float((t1 - t2).norm())
+    gap_deg = float(rotation_error_deg(R1.numpy(), R2.numpy())[0])
+    assert gap_m > 1e-3 and gap_deg > 1e-2
+    assert figures["log_halves_gap_m"] == pytest.approx(math.log(gap_m), abs=1e-9)
+    assert figures["log_halves_gap_deg"] == pytest.approx(math.log(gap_deg), abs=1e-9)

@@ -145,6 +145,10 @@ def _rotation_layer_input(sigma: tuple[float, float, float], seed: int) -> torch
     return torch.from_numpy(U @ np.diag(s) @ V.T)[None]
 
 
+def _rotation(H: torch.Tensor) -> torch.Tensor:
+    return _ProcrustesRotation.apply(H)[0]
+
+
 @pytest.mark.parametrize("sigma", [(1.0, 0.3, -0.25), (1.0, 0.05, -0.03), (1.0, 1e-3, 5e-4),
                                    (1.0, 0.02, 0.0)],
                          ids=["reflection", "near-degenerate-reflection", "near-collinear",
@@ -154,9 +158,9 @@ def test_rotation_layer_gradient_exact_where_well_conditioned(sigma):
     den = [abs(sigma[i] + sigma[j]) for i in range(3) for j in range(3) if i != j]
     eps = GRADIENT_SOFTENING * sigma[0]
     if min(den) >= 1.01 * eps:
-        assert torch.autograd.gradcheck(_ProcrustesRotation.apply, (H,), eps=1e-9, atol=1e-5)
+        assert torch.autograd.gradcheck(_rotation, (H,), eps=1e-9, atol=1e-5)
     G = torch.randn(1, 3, 3, dtype=torch.double, generator=torch.Generator().manual_seed(1))
-    (grad,) = torch.autograd.grad(_ProcrustesRotation.apply(H), H, G)
+    (grad,) = torch.autograd.grad(_rotation(H), H, G)
     assert torch.isfinite(grad).all()
     assert grad.norm() <= 2 * G.norm() / eps * (1 + 1e-9)
 
@@ -169,7 +173,7 @@ def test_rotation_layer_gradient_bounded_at_degeneracy(sigma):
     for seed in range(5):
         G = torch.randn(1, 3, 3, dtype=torch.double,
                         generator=torch.Generator().manual_seed(seed))
-        (grad,) = torch.autograd.grad(_ProcrustesRotation.apply(H), H, G)
+        (grad,) = torch.autograd.grad(_rotation(H), H, G)
         assert torch.isfinite(grad).all()
         assert grad.norm() <= 2 * G.norm() / eps * (1 + 1e-9)
 

@@ -77,12 +77,12 @@ def confidence_features(cam: torch.Tensor, scene: torch.Tensor, network_weights:
         solver_gap = _gap(R, t, alt.R[0].numpy(), alt.t[0].numpy())
     h, wd = depth8.shape
     board = torch.from_numpy(((np.arange(h)[:, None] + np.arange(wd)[None]) % 2 == 0).ravel())
-    halves = [solve(A[None], B[None], (w * mask.double())[None], KABSCH)
-              for mask in (board, ~board)]
+    halves = solve(A[None].expand(2, -1, -1), B[None].expand(2, -1, -1),
+                   w[None] * torch.stack([board, ~board]).double(), KABSCH)   # one batch of 2
     halves_gap = (math.inf, 180.0)
-    if all(bool(s.ok[0]) for s in halves):
-        halves_gap = _gap(halves[0].R[0].numpy(), halves[0].t[0].numpy(),
-                          halves[1].R[0].numpy(), halves[1].t[0].numpy())
+    if bool(halves.ok.all()):
+        R_h, t_h = halves.R.numpy(), halves.t.numpy()
+        halves_gap = _gap(R_h[0], t_h[0], R_h[1], t_h[1])
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = R, t
     try:

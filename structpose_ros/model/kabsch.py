@@ -45,22 +45,27 @@ GRADIENT_SOFTENING = 1e-2
 
 
 class _ProcrustesRotation(torch.autograd.Function):
-    """R = V diag(1, 1, det(V U^T)) U^T from H = U S V^T, with a finite backward pass."""
+    """(R, S): R = V diag(1, 1, det(V U^T)) U^T from H = U S V^T, with a finite backward pass.
+
+    The singular values S come along (not differentiated) for the degeneracy test.
+    """
 
     @staticmethod
-    def forward(ctx: Any, H: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(ctx: Any, H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: D102
         U, S, Vh = torch.linalg.svd(H)
         V = Vh.transpose(-1, -2)
-        d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
-        d = torch.where(d == 0, torch.ones_like(d), d)
+        Ut = U.transpose(-1, -2)
+        M = V @ Ut   # det(M) = m0 . (m1 x m2): a 3x3 determinant without an LU per matrix
+        d = torch.sign((M[..., 0, :] * torch.linalg.cross(M[..., 1, :], M[..., 2, :])).sum(-1))
         D = torch.ones_like(S)
-        D[..., 2] = d
-        R = V @ torch.diag_embed(D) @ U.transpose(-1, -2)
+        D[..., 2] = torch.where(d == 0, 1.0, d)
+        R = (V * D.unsqueeze(-2)) @ Ut   # V diag(D) U^T
         ctx.save_for_backward(U, S, V, D)
-        return R
+        ctx.mark_non_differentiable(S)
+        return R, S
 
     @staticmethod
-    def backward(ctx: Any, G: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def backward(ctx: Any, G: torch.Tensor, _dS: Any) -> torch.Tensor:  # noqa: D102
         U, S, V, D = ctx.saved_tensors
         sigma = S * D
         den = sigma.unsqueeze(-1) + sigma.unsqueeze(-2)
@@ -98,11 +103,12 @@ def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: tor
     A = cam_pts.double()
     B = scene_pts.double()
     w = weights.double()
-    finite = (torch.isfinite(A).all(-1) & torch.isfinite(B).all(-1) & torch.isfinite(w)).all(-1)
+    finite = torch.isfinite(torch.cat([A, B, w.unsqueeze(-1)], -1)).flatten(1).all(-1)
     # Replace non-finite inputs so that no NaN reaches the SVD or the backward pass.
-    A = torch.where(finite[:, None, None], A, torch.zeros_like(A))
-    B = torch.where(finite[:, None, None], B, torch.zeros_like(B))
-    w = torch.where(finite[:, None], w.clamp_min(0.0), torch.zeros_like(w))
+    zero = torch.zeros((), dtype=A.dtype, device=A.device)
+    A = torch.where(finite[:, None, None], A, zero)
+    B = torch.where(finite[:, None, None], B, zero)
+    w = torch.where(finite[:, None], w.clamp_min(0.0), zero)
 
     w_sum = w.sum(-1)
     safe_sum = w_sum.clamp_min(1e-12)
@@ -111,14 +117,12 @@ def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: tor
     A_c = A - mu_A.unsqueeze(1)
     B_c = B - mu_B.unsqueeze(1)
     H = A_c.transpose(1, 2) @ (w.unsqueeze(-1) * B_c)
-    R = _ProcrustesRotation.apply(H)
+    R, S = _ProcrustesRotation.apply(H)
     t = mu_B - (R @ mu_A.unsqueeze(-1)).squeeze(-1)
 
-    with torch.no_grad():
-        S = torch.linalg.svdvals(H)
-        ok = (finite & (w_sum > MIN_WEIGHT_SUM)
-              & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
-              & torch.isfinite(R).flatten(1).all(-1) & torch.isfinite(t).all(-1))
+    ok = (finite & (w_sum > MIN_WEIGHT_SUM)
+          & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
+          & torch.isfinite(torch.cat([R.flatten(1), t], 1)).all(-1))
     nan = torch.full((), float("nan"), dtype=R.dtype, device=R.device)
     R = torch.where(ok[:, None, None], R, nan)
     t = torch.where(ok[:, None], t, nan)
