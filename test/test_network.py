@@ -79,13 +79,14 @@ def test_reflect_padding_changes_only_the_border_and_survives_a_checkpoint(tmp_p
         ModelConfig(padding_mode="circular")
 
 
-def test_log_channel_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_black_borders(
-        tmp_path):
+@pytest.mark.parametrize("normalisation", ["log_channel", "log_centred"])
+def test_log_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_black_borders(
+        tmp_path, normalisation):
     from structpose_ros.core.camera import CameraModel
     from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
 
     torch.manual_seed(0)
-    net = StructPoseNet(ModelConfig(160, 120, input_normalisation="log_channel")).eval()
+    net = StructPoseNet(ModelConfig(160, 120, input_normalisation=normalisation)).eval()
     image = torch.rand(1, 3, 120, 160) * 0.5 + 0.2     # nothing clips, nothing at the floor
     gains = torch.tensor([1.2, 0.9, 0.75]).view(1, 3, 1, 1)      # warm light, a stop darker
     relit = gains * image ** 1.6                                    # and another tone curve
@@ -96,7 +97,15 @@ def test_log_channel_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_
     assert torch.allclose(a.R, b.R, atol=1e-4) and torch.allclose(a.t, b.t, atol=1e-4)
     x = net.normalise(image)
     assert torch.allclose(x.mean(dim=(2, 3)), torch.zeros(1, 3), atol=1e-5)
-    assert torch.allclose(x.std(dim=(2, 3), correction=0), torch.ones(1, 3), atol=1e-4)
+    std = x.std(dim=(2, 3), correction=0)
+    if normalisation == "log_channel":      # each channel its own scale
+        assert torch.allclose(std, torch.ones(1, 3), atol=1e-4)
+    else:                                   # one scale: the channels keep their contrasts
+        assert torch.allclose(std.square().mean(), torch.tensor(1.0), atol=1e-4)
+        skewed = image.clone()
+        skewed[:, 0] = 0.2 + (skewed[:, 0] - 0.2) * 0.3     # less contrast in red
+        ratio = net.normalise(skewed).std(dim=(2, 3), correction=0)
+        assert ratio[0, 0] < 0.5 * ratio[0, 1]
     bordered = image.clone()
     bordered[..., :24] = 0.0                                      # a shift's black border
     assert torch.allclose(net.normalise(bordered)[..., 24:], net.normalise(image[..., 24:]),
@@ -105,7 +114,7 @@ def test_log_channel_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_
     assert not torch.allclose(imagenet.normalise(image), imagenet.normalise(relit), atol=0.1)
     camera = CameraModel(K=K[0].double().numpy(), width=160, height=120)
     path = save_checkpoint(tmp_path / "log.pt", net, camera)
-    assert load_checkpoint(path).build_network().config.input_normalisation == "log_channel"
+    assert load_checkpoint(path).build_network().config.input_normalisation == normalisation
     with pytest.raises(ValueError, match="input_normalisation"):
         ModelConfig(input_normalisation="greyworld")
 

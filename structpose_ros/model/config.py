@@ -8,7 +8,7 @@ from typing import Any
 
 PADDING_MODES = ("zeros", "reflect")
 #: How the network normalises its input image (:meth:`StructPoseNet.normalise`).
-INPUT_NORMALISATIONS = ("imagenet", "log_channel")
+INPUT_NORMALISATIONS = ("imagenet", "log_channel", "log_centred")
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,11 @@ class ModelConfig:
     #: border cells see mirrored image content instead of a black frame).
     padding_mode: str = "zeros"
     #: How the input image is normalised: ``imagenet`` (the fixed ImageNet mean and
-    #: deviation, torchvision's) or ``log_channel`` (each image's log intensities centred
+    #: deviation, torchvision's), ``log_channel`` (each image's log intensities centred
     #: and scaled per channel: the input no longer changes with a gain or a tone curve
-    #: I' = a_c I^g per channel, i.e. exposure, white balance and gamma, up to clipping).
+    #: I' = a_c I^g per channel, i.e. exposure, white balance and gamma, up to clipping) or
+    #: ``log_centred`` (centred per channel, one scale for the three: as blind to a_c I^g,
+    #: and the channels keep their relative contrasts).
     input_normalisation: str = "imagenet"
 
     def __post_init__(self) -> None:

@@ -184,6 +184,9 @@ class StructPoseNet(nn.Module):
         and channel, log(max(I, LOG_FLOOR)) less its mean, over its deviation (at least
         LOG_MIN_STD), both over the pixels that are not black in every channel (the borders a
         shift or a novel view fills in): the same input for a_c * I^g, any a_c > 0, g > 0.
+        ``log_centred``: the same centring, and one deviation for the three channels (the
+        root mean of theirs): as blind to a_c * I^g, and a channel with less contrast than
+        the others keeps it.
         """
         if self.config.input_normalisation == "imagenet":
             return (image - self.pixel_mean) / self.pixel_std
@@ -193,6 +196,8 @@ class StructPoseNet(nn.Module):
         count = seen.sum(dim=(2, 3), keepdim=True).clamp_min(1.0)
         mean = (log * seen).sum(dim=(2, 3), keepdim=True) / count
         var = ((log - mean).square() * seen).sum(dim=(2, 3), keepdim=True) / count
+        if self.config.input_normalisation == "log_centred":
+            var = var.mean(dim=1, keepdim=True)   # one scale for the three channels
         return (log - mean) / var.sqrt().clamp_min(LOG_MIN_STD)
 
     def encode(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
