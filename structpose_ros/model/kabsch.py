@@ -120,9 +120,10 @@ def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: tor
     R, S = _ProcrustesRotation.apply(H)
     t = mu_B - (R @ mu_A.unsqueeze(-1)).squeeze(-1)
 
-    ok = (finite & (w_sum > MIN_WEIGHT_SUM)
-          & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
-          & torch.isfinite(torch.cat([R.flatten(1), t], 1)).all(-1))
+    with torch.no_grad():   # a test, not part of the graph that training differentiates
+        ok = (finite & (w_sum > MIN_WEIGHT_SUM)
+              & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
+              & torch.isfinite(torch.cat([R.flatten(1), t], 1)).all(-1))
     nan = torch.full((), float("nan"), dtype=R.dtype, device=R.device)
     R = torch.where(ok[:, None, None], R, nan)
     t = torch.where(ok[:, None], t, nan)
