@@ -78,6 +78,10 @@ from structpose_ros.pipeline.processor import (
 READY_TEXT = "relocalize ready"
 #: Seconds the worker waits for a frame's depth image to arrive after the colour image.
 DEPTH_WAIT_S = 0.1
+#: Seconds deactivation waits for the worker to finish the frame in hand. It logs through the
+#: node (and /rosout), so the node must not be destroyed under it: a loaded host can take
+#: seconds for one frame, and a log call on a destroyed node can end the process with SIGSEGV.
+WORKER_STOP_TIMEOUT_S = 30.0
 #: Images kept while they wait for their first CameraInfo.
 WAITING_IMAGES = 4
 
@@ -218,7 +222,10 @@ class Relocalization:
             self.timer = None
         self.buffer.close()
         if self.worker is not None and self.worker.is_alive():
-            self.worker.join(timeout=1.5)
+            self.worker.join(timeout=WORKER_STOP_TIMEOUT_S)
+            if self.worker.is_alive():
+                self.log.error(f"the worker did not finish its frame within "
+                               f"{WORKER_STOP_TIMEOUT_S:g} s of the stop")
         self.worker = None
 
     def cleanup(self) -> None:
