@@ -56,6 +56,7 @@ paper:
   jitter_saturation: 0.0
   jitter_white_balance: 0.0
   jitter_gamma: 0.0
+  jitter_shading: 0.0
   shift_max_px: 0
   shift_stage2: true
   rotate_probability: 0.5
@@ -124,6 +125,7 @@ cpu:
   jitter_saturation: 0.3
   jitter_white_balance: 0.0
   jitter_gamma: 0.0
+  jitter_shading: 0.0
   shift_max_px: 24
   shift_stage2: true
   rotate_probability: 0.5
@@ -192,6 +194,7 @@ demo:
   jitter_saturation: 0.3
   jitter_white_balance: 0.0
   jitter_gamma: 0.0
+  jitter_shading: 0.0
   shift_max_px: 24
   shift_stage2: true
   rotate_probability: 0.5

@@ -706,6 +706,26 @@ def test_white_balance_and_gamma_jitter_change_colour_only_when_enabled():
         tc.profile("cpu").replace(jitter_white_balance=1.0)
 
 
+def test_shading_jitter_scales_each_pixel_by_a_smooth_gain_in_its_range():
+    from structpose_ros.training.dataset import jitter_colour, shading_field
+
+    field = shading_field(np.random.default_rng(3), 160, 120, 0.5)[..., 0]
+    assert field.shape == (120, 160)
+    assert 1 / 1.5 - 1e-6 <= field.min() and field.max() <= 1.5 + 1e-6
+    assert np.ptp(field) > 0.1   # it varies over the view ...
+    assert np.abs(np.diff(np.log(field), axis=1)).max() < 2 * np.log(1.5) / 79 + 1e-6
+    assert np.abs(np.diff(np.log(field), axis=0)).max() < 2 * np.log(1.5) / 59 + 1e-6
+    rgb = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    plain = jitter_colour(rgb, np.random.default_rng(7), 0.3, 0.3, 0.3)
+    shaded = jitter_colour(rgb, np.random.default_rng(7), 0.3, 0.3, 0.3, shading=0.5)
+    rng = np.random.default_rng(7)
+    rng.uniform(size=3)   # brightness, contrast, saturation: drawn first, as always
+    gain = shading_field(rng, 160, 120, 0.5)   # the same gain for the three channels
+    unclipped = plain < 1.0
+    np.testing.assert_allclose(shaded[unclipped], np.clip(plain * gain, 0, 1)[unclipped],
+                               atol=1e-6)
+
+
 def test_a_crop_keeps_each_cells_own_targets_and_moves_the_principal_point(scene):
     from structpose_ros.training.dataset import crop_batch, crop_offset
 

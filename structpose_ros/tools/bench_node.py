@@ -202,9 +202,9 @@ def _print_sequential(count: int, r: dict[str, Any]) -> None:
     print(f"sequential, {count} frames: end-to-end p50 {r['end_to_end_ms']['p50']:.1f} ms, "
           f"frame processor alone p50 {r['predict_ms']['p50']:.1f} ms (node's own model time "
           f"{r['node_model_ms_mean']:.1f} ms): overhead {r['overhead_ms_vs_predict']:.1f} ms "
-          f"({r['overhead_ms_vs_node_model_time']:.1f} ms vs the node's model time); target "
-          f"<= {r['target_ms']:.1f} ms: {'met' if r['meets_target'] else 'NOT met'}",
-          flush=True)
+          f"({r['overhead_ms_vs_node_model_time']:.1f} ms vs the node's model time)\n"
+          f"  [{'PASS' if r['meets_target'] else 'FAIL'}] node overhead <= max(5 ms, 5 % of "
+          f"the model time) = {r['target_ms']:.1f} ms, against both", flush=True)
     print(f"  inside the node (means): arrival -> pose published "
           f"{r['node_arrival_to_publish_ms_mean']:.1f} ms = "
           + ", ".join(f"{k} {v:.2f}" for k, v in r["node_stage_ms_mean"].items())

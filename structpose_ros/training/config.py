@@ -123,6 +123,9 @@ class TrainConfig:
     #: Another tone curve: I' = I^g, g drawn log-uniformly from [1 / (1 + x), 1 + x] (0
     #: disables).
     jitter_gamma: float = 0.0
+    #: Light that varies over the view (a lamp moved, the sun on another wall): the image
+    #: times a smooth field of gains in [1 / (1 + x), 1 + x] (0 disables).
+    jitter_shading: float = 0.0
     #: Largest image shift in input pixels, a multiple of 8 (0 disables); the principal point
     #: moves with the image so every target stays exact.
     shift_max_px: int = 0
@@ -208,7 +211,7 @@ class TrainConfig:
                         "stage1_time_budget_s", "stage2_time_budget_s", "weight_decay",
                         "grad_clip_norm", "cosine_floor",
                         "jitter_brightness", "jitter_contrast", "jitter_saturation",
-                        "jitter_white_balance", "jitter_gamma", "shift_max_px",
+                        "jitter_white_balance", "jitter_gamma", "jitter_shading", "shift_max_px",
                         "keep_checkpoints", "rotate_max_deg")
         try:
             self.view_distribution()

@@ -9,10 +9,10 @@ never interpolated across invalid pixels.
 
 :class:`GeometryDataset` turns a prepared frame into tensors for one epoch. Augmentation
 (training only, deterministic for (seed, stage, epoch, frame)): photometric jitter
-(brightness, contrast, saturation; optionally white balance and tone curve) and a shift of
-the image by multiples of 8 px with the principal point moved by the same amount. Because
-the shift is a whole number of output cells, every target moves with the image and stays
-exact; cells shifted in from outside the image are marked ``inside = False`` and never
+(brightness, contrast, saturation; optionally white balance, shading and tone curve) and a
+shift of the image by multiples of 8 px with the principal point moved by the same amount.
+Because the shift is a whole number of output cells, every target moves with the image and
+stays exact; cells shifted in from outside the image are marked ``inside = False`` and never
 trained on. With ``rotate_max_deg`` (stage 1), a share ``rotate_probability`` of the samples
 is instead the view of the camera turned about its centre
 (:mod:`structpose_ros.training.augment`), its targets recomputed from the full-resolution
@@ -204,21 +204,40 @@ class TrainingData:
         return prepare_frame(self.source.get(i), self.input_size, self.keep_depth)
 
 
+def shading_field(rng: np.random.Generator, width: int, height: int, strength: float
+                  ) -> np.ndarray:
+    """(height, width, 1) float32 gains of light that varies smoothly over the image.
+
+    A lamp moved or the sun on another wall lights each part of the view by its own factor:
+    log-gains drawn uniformly from [-1, 1] * log(1 + strength) on a 3 x 3 grid spanning the
+    image, interpolated bilinearly, so every gain lies in [1 / (1 + strength), 1 + strength].
+    """
+    grid = rng.uniform(-1.0, 1.0, (3, 3)) * np.log1p(strength)
+    ys = np.linspace(0.0, 2.0, height)[:, None]
+    xs = np.linspace(0.0, 2.0, width)[None, :]
+    r0, c0 = np.minimum(ys.astype(int), 1), np.minimum(xs.astype(int), 1)
+    fy, fx = ys - r0, xs - c0
+    log_gain = ((1 - fy) * (1 - fx) * grid[r0, c0] + (1 - fy) * fx * grid[r0, c0 + 1]
+                + fy * (1 - fx) * grid[r0 + 1, c0] + fy * fx * grid[r0 + 1, c0 + 1])
+    return np.exp(log_gain).astype(np.float32)[..., None]
+
+
 def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, brightness: float,
                   contrast: float, saturation: float, white_balance: float = 0.0,
-                  gamma: float = 0.0) -> np.ndarray:
+                  gamma: float = 0.0, shading: float = 0.0) -> np.ndarray:
     """(H, W, 3) float32 image in [0, 1] with random brightness, contrast and saturation.
 
-    Then, when enabled, white balance (red and blue gains) and tone curve (a power). Each of
-    the first three factors is drawn uniformly from [1 - x, 1 + x] and they are always drawn
-    (in this order) so that the random stream does not depend on which are enabled; the
-    white balance's two gains (same rule) and the power (log-uniform in [1 / (1 + x),
-    1 + x]) are drawn only when enabled, so that a run with them off draws what it drew
-    before they existed.
+    Then, when enabled, white balance (red and blue gains), shading (a smooth gain field,
+    :func:`shading_field`) and tone curve (a power). Each of the first three factors is
+    drawn uniformly from [1 - x, 1 + x] and they are always drawn (in this order) so that
+    the random stream does not depend on which are enabled; the white balance's two gains
+    (same rule), the shading field and the power (log-uniform in [1 / (1 + x), 1 + x]) are
+    drawn only when enabled, so that a run with them off draws what it drew before they
+    existed.
     """
     b, c, s = (rng.uniform(1 - x, 1 + x) for x in (brightness, contrast, saturation))
     img = rgb.astype(np.float32) / 255.0
-    if brightness == contrast == saturation == white_balance == gamma == 0:
+    if brightness == contrast == saturation == white_balance == gamma == shading == 0:
         return img
     img = img * np.float32(b)
     mean = float((img @ _LUMA).mean())
@@ -228,6 +247,8 @@ def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, brightness: float,
     if white_balance:
         red, blue = rng.uniform(1 - white_balance, 1 + white_balance, 2)
         img = img * np.array([red, 1.0, blue], np.float32)
+    if shading:
+        img = img * shading_field(rng, img.shape[1], img.shape[0], shading)
     img = np.clip(img, 0.0, 1.0)
     if gamma:
         img = img ** np.float32(np.exp(rng.uniform(-1.0, 1.0) * np.log1p(gamma)))
@@ -297,7 +318,7 @@ class GeometryDataset(torch.utils.data.Dataset):
         if self.augment:
             img = jitter_colour(rgb, rng, cfg.jitter_brightness, cfg.jitter_contrast,
                                 cfg.jitter_saturation, cfg.jitter_white_balance,
-                                cfg.jitter_gamma)
+                                cfg.jitter_gamma, cfg.jitter_shading)
         else:
             img = rgb.astype(np.float32) / 255.0
         if novel is not None:
