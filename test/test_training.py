@@ -709,8 +709,9 @@ def test_white_balance_and_gamma_jitter_change_colour_only_when_enabled():
 def test_shading_jitter_scales_each_pixel_by_a_smooth_gain_in_its_range():
     from structpose_ros.training.dataset import jitter_colour, shading_field
 
-    field = shading_field(np.random.default_rng(3), 160, 120, 0.5)[..., 0]
-    assert field.shape == (120, 160)
+    field = shading_field(np.random.default_rng(3), 160, 120, 0.5)
+    assert field.shape == (120, 160, 1) and field.dtype == np.float32   # one gain per pixel
+    field = field[..., 0]
     assert 1 / 1.5 - 1e-6 <= field.min() and field.max() <= 1.5 + 1e-6
     assert np.ptp(field) > 0.1   # it varies over the view ...
     assert np.abs(np.diff(np.log(field), axis=1)).max() < 2 * np.log(1.5) / 79 + 1e-6
@@ -722,8 +723,14 @@ def test_shading_jitter_scales_each_pixel_by_a_smooth_gain_in_its_range():
     rng.uniform(size=3)   # brightness, contrast, saturation: drawn first, as always
     gain = shading_field(rng, 160, 120, 0.5)   # the same gain for the three channels
     unclipped = plain < 1.0
+    assert shaded.dtype == np.float32
     np.testing.assert_allclose(shaded[unclipped], np.clip(plain * gain, 0, 1)[unclipped],
                                atol=1e-6)
+    for shading, draws in ((0.0, 3), (0.5, 3 + 9)):   # the 3 x 3 grid only when enabled
+        used, expected = np.random.default_rng(7), np.random.default_rng(7)
+        jitter_colour(rgb, used, 0.3, 0.3, 0.3, gamma=0.5, shading=shading)
+        expected.uniform(size=draws + 1)   # ... and the power after it
+        assert used.random() == expected.random()
 
 
 def test_a_crop_keeps_each_cells_own_targets_and_moves_the_principal_point(scene):

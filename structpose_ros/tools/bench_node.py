@@ -9,7 +9,7 @@ pose consumer. Two phases, with the same checkpoint and images:
    alone on the same messages in this process, run while the node idles, and
    against the model time the node itself measured (``model_latency_ms_mean`` on
    /diagnostics). Node overhead = median end-to-end - median model time; the target is at
-   most max(5 ms, 5% of the model time).
+   most max(5 ms, 5% of the smaller of the two model times).
 2. *Stream*: the camera publishes at ``--rate`` Hz for ``--duration`` s. Latency
    distribution of the poses received, frames dropped by the node (newest frame wins),
    and the node's resident memory at the start and the end.
@@ -204,7 +204,7 @@ def _print_sequential(count: int, r: dict[str, Any]) -> None:
           f"{r['node_model_ms_mean']:.1f} ms): overhead {r['overhead_ms_vs_predict']:.1f} ms "
           f"({r['overhead_ms_vs_node_model_time']:.1f} ms vs the node's model time)\n"
           f"  [{'PASS' if r['meets_target'] else 'FAIL'}] node overhead <= max(5 ms, 5 % of "
-          f"the model time) = {r['target_ms']:.1f} ms, against both", flush=True)
+          f"the smaller model time) = {r['target_ms']:.1f} ms, against both", flush=True)
     print(f"  inside the node (means): arrival -> pose published "
           f"{r['node_arrival_to_publish_ms_mean']:.1f} ms = "
           + ", ".join(f"{k} {v:.2f}" for k, v in r["node_stage_ms_mean"].items())
