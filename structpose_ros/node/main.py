@@ -30,9 +30,14 @@ def main(args: list[str] | None = None, lifecycle: bool = False) -> int:
                   "cleanup frees the model (lifecycle_msgs services ~/change_state, "
                   "~/get_state).")
         return 0
+    import faulthandler
+
     from structpose_ros.core.environment import prepare_process
 
     prepare_process()
+    # A crash in native code (Fast DDS, rcl, torch) then prints every thread's Python stack
+    # to stderr before the process ends: the place to start a bug report from.
+    faulthandler.enable()
     from structpose_ros.node.nodes import run
 
     code = run(args, lifecycle=lifecycle)
