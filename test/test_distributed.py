@@ -34,9 +34,26 @@ def scene(tmp_path_factory):
     return write_tiny_scene(tmp_path_factory.mktemp("ddp") / "scene")
 
 
-def _train(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def _train(*args: str, timeout: float = 300, env: dict[str, str] | None = None
+           ) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "train", *args],
-                          capture_output=True, text=True, timeout=timeout, cwd=REPO, env=ENV)
+                          capture_output=True, text=True, timeout=timeout, cwd=REPO,
+                          env=env or ENV)
+
+
+def _own_tmpdir(tmp_path: Path) -> dict[str, str]:
+    """ENV with TMPDIR a fresh folder of the test's, to see what a run leaves there."""
+    (tmp_path / "tmp").mkdir()
+    return {**ENV, "TMPDIR": str(tmp_path / "tmp")}
+
+
+def _left_in_tmpdir(tmp_path: Path) -> list[str]:
+    """What a run left in :func:`_own_tmpdir`'s folder, but torch's compile cache.
+
+    (That one is per user and kept by design.)
+    """
+    return [p.name for p in (tmp_path / "tmp").iterdir()
+            if not p.name.startswith("torchinductor_")]
 
 
 def test_each_rank_takes_its_equal_share_of_the_global_batch():
@@ -59,7 +76,8 @@ def test_pose_stage_gradients_and_weights_after_3_steps_equal_one_process(scene,
         res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
                               f"--nproc-per-node={n}", str(TEST_DIR / "ddp_worker.py"),
                               str(scene), str(out)],
-                             capture_output=True, text=True, timeout=300, cwd=TEST_DIR, env=ENV)
+                             capture_output=True, text=True, timeout=300, cwd=TEST_DIR,
+                             env={**ENV, "TMPDIR": str(tmp_path)})   # torchrun's log folders
         assert res.returncode == 0, res.stdout + res.stderr
         runs[n] = [torch.load(out / f"rank{r}-of-{n}.pt", weights_only=True) for r in range(n)]
     single, (rank0, rank1) = runs[1][0], runs[2]
@@ -84,8 +102,9 @@ def test_a_time_budgeted_two_process_run_ends_both_ranks_at_the_same_step(scene,
     out = tmp_path / "run"
     res = _train(str(scene), str(out), "--profile=cpu", *TINY_FLAGS, "--nproc=2",
                  "--stage1-epochs=10000", "--stage1-time-budget-s=4", "--stage2-epochs=0",
-                 "--no-progress")
+                 "--no-progress", env=_own_tmpdir(tmp_path))
     assert res.returncode == 0, res.stdout + res.stderr
+    assert _left_in_tmpdir(tmp_path) == []   # the launcher's folders are removed
     assert "data-parallel: 2 ranks (gloo), global batch 2 (1 per rank)" in res.stdout
     assert "stage 1: time budget of 4 s reached" in res.stdout
     line = next(ln for ln in res.stdout.splitlines() if "stage 1: all 2 ranks ran" in ln)
@@ -131,7 +150,7 @@ def test_a_killed_rank_fails_the_job_within_60_s_and_resume_then_works(scene, tm
             "--no-progress"]
     job = subprocess.Popen([sys.executable, "-m", "structpose_ros.tools.cli", "train", *args,
                             "--nproc", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True, cwd=REPO, env=ENV)
+                           text=True, cwd=REPO, env=_own_tmpdir(tmp_path))
     deadline = time.monotonic() + 120
     while not list((out / "checkpoints").glob("stage1-*.pt")):
         assert job.poll() is None and time.monotonic() < deadline, job.communicate()
@@ -146,6 +165,7 @@ def test_a_killed_rank_fails_the_job_within_60_s_and_resume_then_works(scene, tm
     assert "structpose train: rank 1 of 2 failed (signal SIGKILL" in err
     assert "rank 0 of 2 failed" not in err
     assert "continue with --resume" in err
+    assert _left_in_tmpdir(tmp_path) == []   # removed after a failed rank too
     # Resume on another rank count (one process) from rank 0's last checkpoint.
     res = _train(*args, "--resume")
     assert res.returncode == 0, res.stdout + res.stderr
@@ -170,7 +190,8 @@ def test_two_torchrun_nodes_on_loopback_train_one_model(scene, tmp_path):
          "--max-restarts=0", "-m", "structpose_ros.tools.cli", "train", str(scene), str(out),
          "--profile=cpu", *TINY_FLAGS, "--stage1-epochs=2", "--stage2-epochs=1",
          "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        env={**ENV, "TMPDIR": str(tmp_path)})   # torchrun's log folders
         for _ in range(2)]
     results = [node.communicate(timeout=300) for node in nodes]
     for node, (stdout, stderr) in zip(nodes, results):

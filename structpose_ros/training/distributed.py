@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import tempfile
 import uuid
 from dataclasses import dataclass
 from datetime import timedelta
@@ -147,14 +148,19 @@ def launch_local(nproc: int, argv: list[str]) -> int:
 
     Returns 0, or 1 after one line per failed rank naming it and how it ended.
     """
+    from torch.distributed.elastic.multiprocessing import DefaultLogsSpecs
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
     if "OMP_NUM_THREADS" not in os.environ:   # what torchrun does: no oversubscription
         os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // nproc))
+    # The launcher's per-rank error files go in a folder removed afterwards (by default it
+    # leaves an empty torchelastic_* folder in the temporary directory every run).
+    ranks_dir = tempfile.TemporaryDirectory(prefix="structpose-ranks-")
     config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=nproc,
                           run_id=f"structpose-{uuid.uuid4().hex[:8]}", rdzv_backend="c10d",
-                          rdzv_endpoint="localhost:0", max_restarts=0)
+                          rdzv_endpoint="localhost:0", max_restarts=0,
+                          logs_specs=DefaultLogsSpecs(log_dir=ranks_dir.name))
     try:
         elastic_launch(config, sys.executable)("-m", "structpose_ros.tools.cli", "train", *argv)
     except ChildFailedError as err:
@@ -173,4 +179,6 @@ def launch_local(nproc: int, argv: list[str]) -> int:
               f"the job stopped (rank(s) {', '.join(map(str, others))} with it): continue "
               "with --resume", file=sys.stderr)
         return 1
+    finally:
+        ranks_dir.cleanup()
     return 0
