@@ -21,6 +21,7 @@ paper:
     - 512
     padding_mode: zeros
     input_normalisation: imagenet
+    trunk: resnet34
   seed: 0
   batch_size: 4
   workers: 0
@@ -90,6 +91,7 @@ cpu:
     - 512
     padding_mode: zeros
     input_normalisation: imagenet
+    trunk: resnet34
   seed: 0
   batch_size: 8
   workers: 0
@@ -159,6 +161,7 @@ demo:
     - 512
     padding_mode: zeros
     input_normalisation: imagenet
+    trunk: resnet34
   seed: 0
   batch_size: 8
   workers: 0

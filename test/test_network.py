@@ -79,6 +79,26 @@ def test_reflect_padding_changes_only_the_border_and_survives_a_checkpoint(tmp_p
         ModelConfig(padding_mode="circular")
 
 
+def test_a_resnet18_trunk_has_two_blocks_a_stage_and_survives_a_checkpoint(tmp_path):
+    from structpose_ros.core.camera import CameraModel
+    from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    net = StructPoseNet(ModelConfig(160, 120, trunk="resnet18")).eval()
+    assert [len(getattr(net, f"layer{i}")) for i in range(1, 5)] == [2, 2, 2, 2]
+    assert [len(StructPoseNet(ModelConfig(160, 120)).layer3)] == [6]
+    K = torch.tensor([[[131.0, 0, 79.5], [0, 131.0, 59.5], [0, 0, 1]]])
+    image = torch.rand(1, 3, 120, 160)
+    camera = CameraModel(K=K[0].double().numpy(), width=160, height=120)
+    loaded = load_checkpoint(save_checkpoint(tmp_path / "r18.pt", net, camera)).build_network()
+    assert loaded.config.trunk == "resnet18"
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.eval().network(image, K).scene_coords,
+                                   net.network(image, K).scene_coords)
+    with pytest.raises(ValueError, match="trunk"):
+        ModelConfig(trunk="resnet50")
+
+
 @pytest.mark.parametrize("normalisation", ["log_channel", "log_centred"])
 def test_log_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_black_borders(
         tmp_path, normalisation):
@@ -119,15 +139,16 @@ def test_log_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_black_bo
         ModelConfig(input_normalisation="greyworld")
 
 
-def test_the_trunk_is_torchvision_resnet34_parameter_for_parameter_and_seed_for_seed():
+@pytest.mark.parametrize("trunk", ["resnet34", "resnet18"])
+def test_the_trunk_is_torchvision_resnet_parameter_for_parameter_and_seed_for_seed(trunk):
     torchvision = pytest.importorskip("torchvision")
-    from structpose_ros.model.resnet import ResNet34Trunk
+    from structpose_ros.model.resnet import ResNetTrunk
 
     torch.manual_seed(3)
-    theirs = torchvision.models.resnet34(weights=None)
+    theirs = getattr(torchvision.models, trunk)(weights=None)
     after_theirs = torch.rand(4)
     torch.manual_seed(3)
-    ours = ResNet34Trunk()
+    ours = ResNetTrunk(trunk)
     after_ours = torch.rand(4)
     a, b = theirs.state_dict(), ours.state_dict()
     assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)

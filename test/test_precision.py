@@ -50,13 +50,17 @@ def test_bfloat16_predict_stays_close_to_float32_and_is_deterministic(tiny_check
 
 
 @pytest.mark.e2e
-def test_bench_latency_prints_the_cpu_flags_and_a_row_per_precision():
+def test_bench_latency_prints_the_cpu_flags_and_a_row_per_precision_and_trunk():
     res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "bench", "latency",
-                          "--sizes", "64x48", "--repeats", "1", "--warmup", "0"],
+                          "--sizes", "64x48", "--repeats", "1", "--warmup", "0",
+                          "--trunks", "resnet34,resnet18"],
                          capture_output=True, text=True, timeout=300, cwd=REPO)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "bf16 units:" in res.stdout and "flags:" in res.stdout
     assert "float32 channels_last" in res.stdout and "bfloat16 channels_last" in res.stdout
+    lines = res.stdout.splitlines()
+    at = next(i for i, line in enumerate(lines) if "64x48 resnet18 float32 channels_last" in line)
+    assert "vs resnet34" in lines[at + 1]   # the smaller trunk's ratio to the paper's
     if "avx2" in cpu_flags():
         assert "int8 (one graph)" in res.stdout
 

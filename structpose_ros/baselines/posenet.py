@@ -41,7 +41,7 @@ from structpose_ros.model.network import (
     load_backbone_weights,
 )
 from structpose_ros.model.relocalizer import check_intrinsics, select_device
-from structpose_ros.model.resnet import ResNet34Trunk
+from structpose_ros.model.resnet import ResNetTrunk
 from structpose_ros.training.config import TrainConfig
 from structpose_ros.training.dataset import (
     GeometryDataset,
@@ -64,7 +64,7 @@ class PoseNetRegressor(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        trunk = ResNet34Trunk()
+        trunk = ResNetTrunk()
         # Same module names as StructPoseNet's trunk, so load_backbone_weights applies.
         self.stem = nn.Sequential(trunk.conv1, trunk.bn1, trunk.relu, trunk.maxpool)
         self.layer1, self.layer2 = trunk.layer1, trunk.layer2

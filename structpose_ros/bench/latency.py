@@ -6,7 +6,9 @@ milliseconds: float32 eager, float32 channels-last (the runtime path), channels-
 each other precision's autocast (:mod:`structpose_ros.model.precision`) and int8
 (:mod:`structpose_ros.model.quantize`), with ratios to float32 channels-last. All run in
 the same process, interleaved per size, so the ratios mean something on a shared, noisy
-machine. The CPU's model and ISA flags are printed first.
+machine. The CPU's model and ISA flags are printed first. With several ``--trunks``
+(``ModelConfig.trunk``) each size is timed on each, and every trunk after the first gets a
+line of ratios to the first trunk's same path.
 
 With ``--checkpoint`` (and ``--scene``, a scene folder with a test split) it also runs the
 trained model at its own input size on up to ``--frames`` test frames in each precision and
@@ -56,6 +58,7 @@ class LatencyOptions:
     checkpoint: str = ""
     scene: str = ""
     frames: int = 50
+    trunks: tuple[str, ...] = ("resnet34",)
 
 
 def _time_stages(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repeats: int,
@@ -133,6 +136,12 @@ def _time_int8(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repeats
     return row
 
 
+def _ratios(base: dict[str, float], row: dict[str, float]) -> str:
+    """``base / row`` per stage ('-' where a stage is not timed on its own)."""
+    return "".join(f"{'-':>10}" if math.isnan(row[s]) or math.isnan(base[s])
+                   else f"{base[s] / row[s]:>10.2f}" for s in STAGES)
+
+
 def _cell(value: float) -> str:
     return f"{'-':>10}" if math.isnan(value) else f"{value:>10.1f}"
 
@@ -146,6 +155,31 @@ def cpu_line() -> str:
     units = "yes" if any(f in flags for f in BF16_FLAGS) else "no"
     return f"CPU: {name}; flags: {' '.join(have) or 'none of ' + ' '.join(ISA_FLAGS)}; " \
            f"bf16 units: {units}"
+
+
+def _time_paths(net: StructPoseNet, args: LatencyOptions, others: list[str]
+                ) -> dict[str, dict[str, float]]:
+    """Every path's stage times (ms) for ``net`` (eval, on its device) at its input size."""
+    import torch
+
+    w, h = net.config.input_size
+    device = net.pixel_mean.device
+    image = torch.rand(1, 3, h, w, device=device)
+    f = 525.0 * w / 640
+    K = torch.tensor([[[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]], device=device)
+    eager = _time_stages(net, image, K, args.repeats, args.warmup)
+    net_cl = net.to(memory_format=torch.channels_last)
+    image_cl = image.contiguous(memory_format=torch.channels_last)
+    rows = {"float32 eager": eager,
+            "float32 channels_last": _time_stages(net_cl, image_cl, K, args.repeats,
+                                                  args.warmup)}
+    for p in others:
+        if p == "int8":
+            rows["int8 (one graph)"] = _time_int8(net, image, K, args.repeats, args.warmup)
+        else:
+            rows[f"{p} channels_last"] = _time_stages(net_cl, image_cl, K, args.repeats,
+                                                      args.warmup, p)
+    return rows
 
 
 def run(args: LatencyOptions) -> int:
@@ -175,33 +209,25 @@ def run(args: LatencyOptions) -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, {args.repeats} runs, "
           "median ms per stage; ratio = float32 channels-last / this row")
-    header = f"{'size':>9} {'path':<22}" + "".join(f"{s:>10}" for s in STAGES)
+    col = 9 if len(args.trunks) == 1 else 18   # the size (and trunk) column
+    header = f"{'size':>{col}} {'path':<22}" + "".join(f"{s:>10}" for s in STAGES)
     print(header)
     print("-" * len(header))
-    for w, h in args.sizes:
-        net = StructPoseNet(ModelConfig(input_width=w, input_height=h)).eval().to(device)
-        image = torch.rand(1, 3, h, w, device=device)
-        f = 525.0 * w / 640
-        K = torch.tensor([[[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]], device=device)
-        eager = _time_stages(net, image, K, args.repeats, args.warmup)
-        net_cl = net.to(memory_format=torch.channels_last)
-        image_cl = image.contiguous(memory_format=torch.channels_last)
-        rows = {"float32 eager": eager,
-                "float32 channels_last": _time_stages(net_cl, image_cl, K, args.repeats,
-                                                      args.warmup)}
-        for p in others:
-            if p == "int8":
-                rows["int8 (one graph)"] = _time_int8(net, image, K, args.repeats, args.warmup)
-            else:
-                rows[f"{p} channels_last"] = _time_stages(net_cl, image_cl, K, args.repeats,
-                                                          args.warmup, p)
+    first: dict[str, dict[str, float]] = {}
+    for (w, h), trunk in ((size, t) for size in args.sizes for t in args.trunks):
+        rows = _time_paths(StructPoseNet(ModelConfig(input_width=w, input_height=h,
+                                                     trunk=trunk)).eval().to(device),
+                           args, others)
+        if trunk == args.trunks[0]:
+            first = rows
         base = rows["float32 channels_last"]
+        label = f"{w}x{h}" if len(args.trunks) == 1 else f"{w}x{h} {trunk}"
         for name, row in rows.items():
-            print(f"{f'{w}x{h}':>9} {name:<22}" + "".join(_cell(row[s]) for s in STAGES))
+            print(f"{label:>{col}} {name:<22}" + "".join(_cell(row[s]) for s in STAGES))
             if name != "float32 channels_last":
-                print(f"{'':>9} {'  ratio':<22}" + "".join(
-                    f"{'-':>10}" if math.isnan(row[s]) else f"{base[s] / row[s]:>10.2f}"
-                    for s in STAGES))
+                print(f"{'':>{col}} {'  ratio':<22}" + _ratios(base, row))
+            if trunk != args.trunks[0]:
+                print(f"{'':>{col}} {f'  vs {args.trunks[0]}':<22}" + _ratios(first[name], row))
     if args.checkpoint:
         from structpose_ros.pipeline.config import is_map_set
 

@@ -9,6 +9,8 @@ from typing import Any
 PADDING_MODES = ("zeros", "reflect")
 #: How the network normalises its input image (:meth:`StructPoseNet.normalise`).
 INPUT_NORMALISATIONS = ("imagenet", "log_channel", "log_centred")
+#: The trunks the network can be built on (structpose_ros.model.resnet.TRUNK_LAYERS).
+TRUNKS = ("resnet34", "resnet18")
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,10 @@ class ModelConfig:
     #: ``log_centred`` (centred per channel, one scale for the three: as blind to a_c I^g,
     #: and the channels keep their relative contrasts).
     input_normalisation: str = "imagenet"
+    #: The trunk: ``resnet34`` (the paper's) or ``resnet18`` (the same stages and channels
+    #: with 2 blocks each: about half the trunk's arithmetic; README "Speed", the 20 ms
+    #: predict). The heads, the decoder and the weighting CNN are the same for both.
+    trunk: str = "resnet34"
 
     def __post_init__(self) -> None:
         for name in ("input_width", "input_height"):
@@ -54,7 +60,7 @@ class ModelConfig:
                                  f"got {value!r}")
         if self.scene_kernel % 2 != 1:
             raise ValueError(f"ModelConfig.scene_kernel must be odd, got {self.scene_kernel}")
-        for name, choices in (("padding_mode", PADDING_MODES),
+        for name, choices in (("trunk", TRUNKS), ("padding_mode", PADDING_MODES),
                               ("input_normalisation", INPUT_NORMALISATIONS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"ModelConfig.{name} must be one of {choices}, got "

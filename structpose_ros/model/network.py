@@ -1,9 +1,10 @@
 """The structpose network (docs/method.md, steps 2-8).
 
-Image (B, 3, H, W) -> ResNet-34 trunk -> scene coordinates at 1/8, proximity depth at 1/8
-and 1/16 (LinkNet decoder), camera points by unprojecting the 1/8 depth with K, a weight per
-1/8 cell, and the camera-to-scene pose by weighted Kabsch. The stages are separate methods
-so that the latency benchmark can time them and the exported graph can stop before Kabsch.
+Image (B, 3, H, W) -> ResNet-34 trunk (or ResNet-18's: ``ModelConfig.trunk``) -> scene
+coordinates at 1/8, proximity depth at 1/8 and 1/16 (LinkNet decoder), camera points by
+unprojecting the 1/8 depth with K, a weight per 1/8 cell, and the camera-to-scene pose by
+weighted Kabsch. The stages are separate methods so that the latency benchmark can time them
+and the exported graph can stop before Kabsch.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import torch
 from torch import nn
 
 from structpose_ros.model.config import ModelConfig
-from structpose_ros.model.resnet import ResNet34Trunk
+from structpose_ros.model.resnet import ResNetTrunk
 from structpose_ros.model.solver import KABSCH, Solution, SolverConfig, solve
 
 #: ImageNet normalisation that torchvision's ResNet expects (RGB, images in [0, 1]).
@@ -120,7 +121,7 @@ def camera_rays(height: int, width: int, K_input: torch.Tensor) -> torch.Tensor:
 
 
 class StructPoseNet(nn.Module):
-    """ResNet-34 trunk with scene-coordinate head, LinkNet depth decoder and weighting CNN.
+    """ResNet trunk with scene-coordinate head, LinkNet depth decoder and weighting CNN.
 
     ``scene_mean`` (metres, world frame) and ``mean_depth`` (metres) are per-scene statistics
     of the training data; they are buffers kept out of the state dict because the
@@ -135,7 +136,7 @@ class StructPoseNet(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or ModelConfig()
-        trunk = ResNet34Trunk()
+        trunk = ResNetTrunk(config.trunk)
         self.stem = nn.Sequential(trunk.conv1, trunk.bn1, trunk.relu, trunk.maxpool)
         self.layer1, self.layer2 = trunk.layer1, trunk.layer2
         self.layer3, self.layer4 = trunk.layer3, trunk.layer4

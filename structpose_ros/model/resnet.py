@@ -1,10 +1,10 @@
-"""The ResNet-34 trunk, without torchvision at run time.
+"""The ResNet-34 trunk (or ResNet-18's), without torchvision at run time.
 
 The same modules, names and random initialisation as ``torchvision.models.resnet34(
-weights=None)`` (test/test_network.py checks parameter for parameter and the random-number
-state after construction), so checkpoints, seeds and ImageNet state dicts carry over; but the
-model needs only torch, which lets it run where torchvision is not installed (a bare GPU
-machine: ``structpose bench gpu``).
+weights=None)`` (and ``resnet18``; test/test_network.py checks parameter for parameter and
+the random-number state after construction), so checkpoints, seeds and ImageNet state dicts
+carry over; but the model needs only torch, which lets it run where torchvision is not
+installed (a bare GPU machine: ``structpose bench gpu``).
 """
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-#: Blocks per stage of ResNet-34.
-LAYERS = (3, 4, 6, 3)
+#: Basic blocks per stage (layer1-4) of each trunk. ResNet-34 is the paper's; ResNet-18 has
+#: the same stages and channels with fewer blocks (half the trunk's arithmetic).
+TRUNK_LAYERS = {"resnet34": (3, 4, 6, 3), "resnet18": (2, 2, 2, 2)}
 
 
 class BasicBlock(nn.Module):
@@ -36,20 +37,26 @@ class BasicBlock(nn.Module):
         return self.relu(out + identity)
 
 
-class ResNet34Trunk(nn.Module):
-    """conv1, bn1, relu, maxpool, layer1-4 of ResNet-34; ``fc`` only to initialise alike."""
+class ResNetTrunk(nn.Module):
+    """conv1, bn1, relu, maxpool, layer1-4 of ``name``; ``fc`` only to initialise alike.
 
-    def __init__(self) -> None:
+    ``name`` is a key of :data:`TRUNK_LAYERS`.
+    """
+
+    def __init__(self, name: str = "resnet34") -> None:
         super().__init__()
+        if name not in TRUNK_LAYERS:
+            raise ValueError(f"trunk must be one of {tuple(TRUNK_LAYERS)}, got {name!r}")
+        layers = TRUNK_LAYERS[name]
         self._inplanes = 64
         self.conv1 = nn.Conv2d(3, 64, 7, 2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, padding=1)
-        self.layer1 = self._make_layer(64, LAYERS[0])
-        self.layer2 = self._make_layer(128, LAYERS[1], stride=2)
-        self.layer3 = self._make_layer(256, LAYERS[2], stride=2)
-        self.layer4 = self._make_layer(512, LAYERS[3], stride=2)
+        self.layer1 = self._make_layer(64, layers[0])
+        self.layer2 = self._make_layer(128, layers[1], stride=2)
+        self.layer3 = self._make_layer(256, layers[2], stride=2)
+        self.layer4 = self._make_layer(512, layers[3], stride=2)
         self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
         # torchvision builds the classifier too; building it here draws the same random
         # numbers, so that a seed gives the same trunk and the same layers after it.
@@ -72,4 +79,4 @@ class ResNet34Trunk(nn.Module):
         return nn.Sequential(*layers)
 
 
-__all__ = ["BasicBlock", "ResNet34Trunk"]
+__all__ = ["TRUNK_LAYERS", "BasicBlock", "ResNetTrunk"]

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from structpose_ros.bench.latency import SIZES, LatencyOptions
+from structpose_ros.model.config import TRUNKS
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -37,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "map's memory")
     parser.add_argument("--scene", default="", help="scene folder of --checkpoint's test frames")
     parser.add_argument("--frames", type=int, default=50, help="test frames for --checkpoint")
+    parser.add_argument("--trunks", default="resnet34",
+                        help="comma-separated trunks of the random network (resnet34, "
+                             "resnet18); each after the first gets ratios to the first "
+                             "(default: %(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,13 +53,18 @@ def run(args: argparse.Namespace) -> int:
     except argparse.ArgumentTypeError as err:
         print(f"structpose bench latency: {err}")
         return 2
+    trunks = tuple(args.trunks.split(","))
+    unknown = [t for t in trunks if t not in TRUNKS]
+    if unknown:
+        print(f"structpose bench latency: --trunks {unknown[0]!r} is none of {', '.join(TRUNKS)}")
+        return 2
     if args.checkpoint and not args.scene:
         print("structpose bench latency: --checkpoint needs --scene (its test frames)")
         return 2
     try:
         return latency.run(LatencyOptions(args.repeats, args.warmup, sizes, args.device,
                                           args.threads, tuple(args.precisions.split(",")),
-                                          args.checkpoint, args.scene, args.frames))
+                                          args.checkpoint, args.scene, args.frames, trunks))
     except ValueError as err:   # PrecisionError, CheckpointError, MapSetError, SourceError
         print(f"structpose bench latency: {err}")
         return 2
