@@ -48,8 +48,8 @@ class ModelConfig:
     #: and the channels keep their relative contrasts).
     input_normalisation: str = "imagenet"
     #: The trunk: ``resnet34`` (the paper's) or ``resnet18`` (the same stages and channels
-    #: with 2 blocks each: about half the trunk's arithmetic; README "Speed", the 20 ms
-    #: predict). The heads, the decoder and the weighting CNN are the same for both.
+    #: with 2 blocks each: about half the trunk's arithmetic; README, "A smaller
+    #: trunk"). The heads, the decoder and the weighting CNN are the same for both.
     trunk: str = "resnet34"
 
     def __post_init__(self) -> None:

@@ -302,14 +302,17 @@ def align(out: NetworkOutput, uniform_weights: bool = False, solver: SolverConfi
 
 
 def load_backbone_weights(net: StructPoseNet, path: str | Path) -> None:
-    """Load a local torchvision ResNet-34 state dict (e.g. ImageNet) into the trunk.
+    """Load a local torchvision ResNet state dict (e.g. ImageNet) into the trunk.
+
+    The state dict is of the network's own trunk (``resnet34`` or ``resnet18``).
 
     The file is read with ``weights_only=True``; its ``fc.*`` entries are ignored. Missing or
     mis-shaped trunk entries are an error naming them.
     """
     state = torch.load(Path(path), map_location="cpu", weights_only=True)
     if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a ResNet-34 state dict, got {type(state).__name__}")
+        raise ValueError(f"{path}: expected a {net.config.trunk} state dict, got "
+                         f"{type(state).__name__}")
     mapping = {"conv1": "stem.0", "bn1": "stem.1"}
     remapped = {}
     for key, value in state.items():
@@ -323,7 +326,8 @@ def load_backbone_weights(net: StructPoseNet, path: str | Path) -> None:
     unexpected = sorted(set(remapped) - set(own))
     bad_shape = sorted(k for k in set(own) & set(remapped) if own[k].shape != remapped[k].shape)
     if missing or unexpected or bad_shape:
-        raise ValueError(f"{path}: not a torchvision ResNet-34 state dict (missing {missing[:5]}, "
-                         f"unexpected {unexpected[:5]}, wrong shape {bad_shape[:5]})")
+        raise ValueError(f"{path}: not a torchvision {net.config.trunk} state dict (missing "
+                         f"{missing[:5]}, unexpected {unexpected[:5]}, wrong shape "
+                         f"{bad_shape[:5]})")
     net.load_state_dict(remapped, strict=False)
 

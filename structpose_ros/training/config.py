@@ -162,7 +162,7 @@ class TrainConfig:
     #: Prepare every training frame once and keep it in memory (needed for bags); False reads
     #: scene folders frame by frame each epoch (for scenes too large for memory).
     cache_frames: bool = True
-    #: Local torchvision ResNet-34 state dict (e.g. ImageNet) for the trunk; "" = random init.
+    #: Local torchvision state dict of the trunk (e.g. ImageNet); "" = random init.
     backbone_weights: str = ""
     #: A map update: a structpose checkpoint (model.pt) whose weights and scene statistics
     #: start training, so that the model stays in that map's frame; its network config must
