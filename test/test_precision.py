@@ -65,6 +65,15 @@ def test_bench_latency_prints_the_cpu_flags_and_a_row_per_precision_and_trunk():
         assert "int8 (one graph)" in res.stdout
 
 
+def test_bench_latency_refuses_an_unknown_trunk_in_one_line_naming_the_choices():
+    res = subprocess.run([sys.executable, "-m", "structpose_ros.tools.cli", "bench", "latency",
+                          "--trunks", "resnet34,resnet50"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode == 2 and "Traceback" not in res.stdout + res.stderr
+    assert res.stdout.strip() == ("structpose bench latency: --trunks 'resnet50' is none of "
+                                  "resnet34, resnet18")
+
+
 def test_bench_latency_splits_a_trained_models_predict_and_judges_the_20_ms_claim(tmp_path):
     from conftest import make_checkpoint
     from tiny_scene import write_tiny_scene
