@@ -9,8 +9,11 @@ from typing import Any
 PADDING_MODES = ("zeros", "reflect")
 #: How the network normalises its input image (:meth:`StructPoseNet.normalise`).
 INPUT_NORMALISATIONS = ("imagenet", "log_channel", "log_centred")
-#: The trunks the network can be built on (structpose_ros.model.resnet.TRUNK_LAYERS).
-TRUNKS = ("resnet34", "resnet18")
+#: Basic blocks per stage (layer1-4) of each trunk the network can be built on
+#: (structpose_ros.model.resnet). ResNet-34 is the paper's; ResNet-18 has the same stages and
+#: channels with fewer blocks (half the trunk's arithmetic).
+TRUNK_LAYERS = {"resnet34": (3, 4, 6, 3), "resnet18": (2, 2, 2, 2)}
+TRUNKS = tuple(TRUNK_LAYERS)
 
 
 @dataclass(frozen=True)

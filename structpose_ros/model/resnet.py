@@ -12,9 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-#: Basic blocks per stage (layer1-4) of each trunk. ResNet-34 is the paper's; ResNet-18 has
-#: the same stages and channels with fewer blocks (half the trunk's arithmetic).
-TRUNK_LAYERS = {"resnet34": (3, 4, 6, 3), "resnet18": (2, 2, 2, 2)}
+from structpose_ros.model.config import TRUNK_LAYERS
 
 
 class BasicBlock(nn.Module):
@@ -40,7 +38,7 @@ class BasicBlock(nn.Module):
 class ResNetTrunk(nn.Module):
     """conv1, bn1, relu, maxpool, layer1-4 of ``name``; ``fc`` only to initialise alike.
 
-    ``name`` is a key of :data:`TRUNK_LAYERS`.
+    ``name`` is a key of :data:`~structpose_ros.model.config.TRUNK_LAYERS`.
     """
 
     def __init__(self, name: str = "resnet34") -> None:
@@ -79,4 +77,4 @@ class ResNetTrunk(nn.Module):
         return nn.Sequential(*layers)
 
 
-__all__ = ["TRUNK_LAYERS", "BasicBlock", "ResNetTrunk"]
+__all__ = ["BasicBlock", "ResNetTrunk"]
