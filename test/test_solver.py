@@ -8,7 +8,7 @@ import torch
 
 from structpose_ros.model.config import KABSCH, SolverConfig, SolverError
 from structpose_ros.model.kabsch import weighted_kabsch
-from structpose_ros.model.solver import solve
+from structpose_ros.model.solver import one_thread, solve
 
 
 def _scene(seed: int, outliers: float = 0.3, noise: float = 0.01):
@@ -74,6 +74,38 @@ def test_robust_solver_failure_is_not_ok_with_finite_gradients():
     (torch.nan_to_num(sol.R).sum() + torch.nan_to_num(sol.t).sum()).backward()
     for x in (cam, scene, w):
         assert torch.isfinite(x.grad).all()
+
+
+def test_a_non_finite_element_fails_alone_and_inference_gives_the_training_pose():
+    cam, scene, w, _, _ = _scene(6)
+    cfg = SolverConfig("robust", iterations=3, depth_prior=1.0)
+    broken = cam.clone()
+    broken[0, 7, 1] = float("nan")
+    batch = (torch.cat([broken, cam]), torch.cat([scene, scene]), torch.cat([w, w]))
+    with torch.inference_mode():   # the run-time path: no autograd bookkeeping
+        fast = solve(*batch, config=cfg)
+    trained = solve(*(x.clone().requires_grad_() for x in batch), config=cfg)
+    assert fast.ok.tolist() == [False, True] and torch.isnan(fast.R[0]).all()
+    torch.testing.assert_close(fast.R[1], trained.R[1].detach(), rtol=0, atol=0)
+    torch.testing.assert_close(fast.t[1], trained.t[1].detach(), rtol=0, atol=0)
+    alone = solve(cam, scene, w, cfg)
+    torch.testing.assert_close(fast.R[1:], alone.R, rtol=0, atol=1e-12)   # batched LAPACK
+
+
+def test_the_solver_runs_on_one_thread_and_gives_the_caller_its_threads_back():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with one_thread(torch.device("cpu")):
+            assert torch.get_num_threads() == 1
+        with pytest.raises(RuntimeError), one_thread(torch.device("cpu")):
+            raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+        cam, scene, w, _, _ = _scene(7)
+        solve(cam, scene, w, SolverConfig("robust"))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_robust_solver_passes_gradcheck():

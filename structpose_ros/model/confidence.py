@@ -25,7 +25,7 @@ import torch
 from structpose_ros.core.covariance import CovarianceError, raw_covariance
 from structpose_ros.core.geometry import rotation_error_deg
 from structpose_ros.model.config import KABSCH, SolverConfig
-from structpose_ros.model.solver import solve
+from structpose_ros.model.solver import one_thread, solve
 
 CHECKPOINT_KEY = "confidence"
 #: The event the confidence is the probability of: position and rotation errors within these.
@@ -65,35 +65,36 @@ def confidence_features(cam: torch.Tensor, scene: torch.Tensor, network_weights:
     tensors), on a (h, w) grid in row order; ``solved_weights`` (N,) the weights of its last
     step, (R, t) its pose; ``depth8`` (h, w) and ``depth16`` the two depth branches (metres).
     """
-    w = solved_weights.double()
-    A, B = cam.double(), scene.double()
-    r = (A @ torch.from_numpy(R).T + torch.from_numpy(t) - B).norm(dim=-1)
-    total = float(w.sum())
-    residual = math.sqrt(float((w * r * r).sum()) / total) if total > 0 else math.inf
-    other = SolverConfig("robust") if solver.name == "kabsch" else KABSCH
-    alt = solve(A[None], B[None], network_weights.double()[None], other)
-    solver_gap = (math.inf, 180.0)
-    if bool(alt.ok[0]):
-        solver_gap = _gap(R, t, alt.R[0].numpy(), alt.t[0].numpy())
-    h, wd = depth8.shape
-    board = torch.from_numpy(((np.arange(h)[:, None] + np.arange(wd)[None]) % 2 == 0).ravel())
-    halves = solve(A[None].expand(2, -1, -1), B[None].expand(2, -1, -1),
-                   w[None] * torch.stack([board, ~board]).double(), KABSCH)   # one batch of 2
-    halves_gap = (math.inf, 180.0)
-    if bool(halves.ok.all()):
-        R_h, t_h = halves.R.numpy(), halves.t.numpy()
-        halves_gap = _gap(R_h[0], t_h[0], R_h[1], t_h[1])
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = R, t
-    try:
-        cov = raw_covariance(A.numpy(), B.numpy(), w.numpy(), pose)
-        std = math.sqrt(max(float(np.trace(cov.position)), 0.0))
-    except CovarianceError:
-        std = math.inf
-    coarse = np.repeat(np.repeat(depth16, 2, axis=0), 2, axis=1)[:h, :wd]
-    ok = (depth8 > 0) & (coarse > 0)
-    branch = float(np.median(np.abs(np.log(depth8[ok] / coarse[ok])))) if ok.any() else 1.0
-    net_mass = float(network_weights.double().sum())
+    with one_thread(cam.device):
+        w = solved_weights.double()
+        A, B = cam.double(), scene.double()
+        r = (A @ torch.from_numpy(R).T + torch.from_numpy(t) - B).norm(dim=-1)
+        total = float(w.sum())
+        residual = math.sqrt(float((w * r * r).sum()) / total) if total > 0 else math.inf
+        other = SolverConfig("robust") if solver.name == "kabsch" else KABSCH
+        alt = solve(A[None], B[None], network_weights.double()[None], other)
+        solver_gap = (math.inf, 180.0)
+        if bool(alt.ok[0]):
+            solver_gap = _gap(R, t, alt.R[0].numpy(), alt.t[0].numpy())
+        h, wd = depth8.shape
+        board = torch.from_numpy(((np.arange(h)[:, None] + np.arange(wd)[None]) % 2 == 0).ravel())
+        halves = solve(A[None].expand(2, -1, -1), B[None].expand(2, -1, -1),
+                       w[None] * torch.stack([board, ~board]).double(), KABSCH)   # one batch of 2
+        halves_gap = (math.inf, 180.0)
+        if bool(halves.ok.all()):
+            R_h, t_h = halves.R.numpy(), halves.t.numpy()
+            halves_gap = _gap(R_h[0], t_h[0], R_h[1], t_h[1])
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = R, t
+        try:
+            cov = raw_covariance(A.numpy(), B.numpy(), w.numpy(), pose)
+            std = math.sqrt(max(float(np.trace(cov.position)), 0.0))
+        except CovarianceError:
+            std = math.inf
+        coarse = np.repeat(np.repeat(depth16, 2, axis=0), 2, axis=1)[:h, :wd]
+        ok = (depth8 > 0) & (coarse > 0)
+        branch = float(np.median(np.abs(np.log(depth8[ok] / coarse[ok])))) if ok.any() else 1.0
+        net_mass = float(network_weights.double().sum())
     return {
         "mean_weight": float(w.mean()),
         "log_residual_m": _log(residual),

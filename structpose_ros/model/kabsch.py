@@ -44,6 +44,18 @@ MIN_SINGULAR_RATIO = 1e-10
 GRADIENT_SOFTENING = 1e-2
 
 
+def _rotation(H: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """R = V diag(1, 1, det(V U^T)) U^T of H = U S V^T, with S, U, V and that diagonal D."""
+    U, S, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(-1, -2)
+    Ut = U.transpose(-1, -2)
+    M = V @ Ut   # det(M) = m0 . (m1 x m2): a 3x3 determinant without an LU per matrix
+    d = torch.sign((M[..., 0, :] * torch.linalg.cross(M[..., 1, :], M[..., 2, :])).sum(-1))
+    D = torch.ones_like(S)
+    D[..., 2] = torch.where(d == 0, 1.0, d)
+    return (V * D.unsqueeze(-2)) @ Ut, S, U, V, D   # V diag(D) U^T
+
+
 class _ProcrustesRotation(torch.autograd.Function):
     """(R, S): R = V diag(1, 1, det(V U^T)) U^T from H = U S V^T, with a finite backward pass.
 
@@ -52,14 +64,7 @@ class _ProcrustesRotation(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: D102
-        U, S, Vh = torch.linalg.svd(H)
-        V = Vh.transpose(-1, -2)
-        Ut = U.transpose(-1, -2)
-        M = V @ Ut   # det(M) = m0 . (m1 x m2): a 3x3 determinant without an LU per matrix
-        d = torch.sign((M[..., 0, :] * torch.linalg.cross(M[..., 1, :], M[..., 2, :])).sum(-1))
-        D = torch.ones_like(S)
-        D[..., 2] = torch.where(d == 0, 1.0, d)
-        R = (V * D.unsqueeze(-2)) @ Ut   # V diag(D) U^T
+        R, S, U, V, D = _rotation(H)
         ctx.save_for_backward(U, S, V, D)
         ctx.mark_non_differentiable(S)
         return R, S
@@ -100,31 +105,57 @@ def weighted_kabsch(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: tor
     if weights.shape != cam_pts.shape[:2]:
         raise ValueError(f"weights {tuple(weights.shape)} must be (B, N) = "
                          f"{tuple(cam_pts.shape[:2])}")
+    A, B, w, finite = sanitised(cam_pts, scene_pts, weights)
+    R, t, ok = aligned(A, B, w)
+    ok = ok & finite
+    return nan_unless(ok, R, t) + (ok,)
+
+
+def sanitised(cam_pts: torch.Tensor, scene_pts: torch.Tensor, weights: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """float64 (A, B, w) and ``finite`` (B,), the batch elements without a non-finite value.
+
+    The others are zeroed, so that no NaN reaches the SVD or a gradient; negative weights
+    are clamped to 0.
+    """
     A = cam_pts.double()
     B = scene_pts.double()
     w = weights.double()
-    finite = torch.isfinite(torch.cat([A, B, w.unsqueeze(-1)], -1)).flatten(1).all(-1)
-    # Replace non-finite inputs so that no NaN reaches the SVD or the backward pass.
+    finite = (torch.isfinite(A).flatten(1).all(-1) & torch.isfinite(B).flatten(1).all(-1)
+              & torch.isfinite(w).all(-1))
+    if bool(finite.all()):
+        return A, B, w.clamp_min(0.0), finite
     zero = torch.zeros((), dtype=A.dtype, device=A.device)
-    A = torch.where(finite[:, None, None], A, zero)
-    B = torch.where(finite[:, None, None], B, zero)
-    w = torch.where(finite[:, None], w.clamp_min(0.0), zero)
+    return (torch.where(finite[:, None, None], A, zero),
+            torch.where(finite[:, None, None], B, zero),
+            torch.where(finite[:, None], w.clamp_min(0.0), zero), finite)
 
+
+def aligned(A: torch.Tensor, B: torch.Tensor, w: torch.Tensor
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(R, t, ok) of :func:`weighted_kabsch` for :func:`sanitised` input, without the NaN.
+
+    Where ``ok`` is False, R and t are finite but meaningless; the solvers' iterations
+    continue from them (replaced) and NaN is written once, at the end.
+    """
     w_sum = w.sum(-1)
     safe_sum = w_sum.clamp_min(1e-12)
     mu_A = (w.unsqueeze(-1) * A).sum(1) / safe_sum.unsqueeze(-1)
     mu_B = (w.unsqueeze(-1) * B).sum(1) / safe_sum.unsqueeze(-1)
-    A_c = A - mu_A.unsqueeze(1)
-    B_c = B - mu_B.unsqueeze(1)
-    H = A_c.transpose(1, 2) @ (w.unsqueeze(-1) * B_c)
-    R, S = _ProcrustesRotation.apply(H)
+    H = (A - mu_A.unsqueeze(1)).transpose(1, 2) @ (w.unsqueeze(-1) * (B - mu_B.unsqueeze(1)))
+    if torch.is_grad_enabled() and H.requires_grad:
+        R, S = _ProcrustesRotation.apply(H)
+    else:   # the same forward, without the autograd bookkeeping (inference)
+        R, S = _rotation(H)[:2]
     t = mu_B - (R @ mu_A.unsqueeze(-1)).squeeze(-1)
-
     with torch.no_grad():   # a test, not part of the graph that training differentiates
-        ok = (finite & (w_sum > MIN_WEIGHT_SUM)
-              & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
-              & torch.isfinite(torch.cat([R.flatten(1), t], 1)).all(-1))
-    nan = torch.full((), float("nan"), dtype=R.dtype, device=R.device)
-    R = torch.where(ok[:, None, None], R, nan)
-    t = torch.where(ok[:, None], t, nan)
+        ok = ((w_sum > MIN_WEIGHT_SUM) & (S[:, 1] > MIN_SINGULAR_RATIO * S[:, 0]) & (S[:, 0] > 0)
+              & torch.isfinite(R).flatten(1).all(-1) & torch.isfinite(t).all(-1))
     return R, t, ok
+
+
+def nan_unless(ok: torch.Tensor, R: torch.Tensor, t: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """R and t with NaN wherever ``ok`` is False, so that nobody mistakes them for a pose."""
+    nan = torch.full((), float("nan"), dtype=R.dtype, device=R.device)
+    return torch.where(ok[:, None, None], R, nan), torch.where(ok[:, None], t, nan)

@@ -168,7 +168,9 @@ class QuantisedMaps:
         prepared.eval()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.graph = convert_fx(prepared)
+            # x86 int8 tensors are channels-last: the float32 modules take their weights in
+            # that layout once here instead of reordering them on every call.
+            self.graph = convert_fx(prepared).to(memory_format=torch.channels_last)
         self.net = net
         self.float_modules = keep_float
 

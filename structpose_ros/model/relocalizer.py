@@ -162,7 +162,6 @@ class Relocalizer:
         if self.precision == "int8":
             self._int8 = quantize.QuantisedMaps(self.net, calibration,
                                                 str(self.checkpoint.path or "checkpoint"))
-            channels_last = False   # the quantised graph keeps its own layout
         self.channels_last = channels_last
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
