@@ -35,6 +35,7 @@ paper:
   stage1_crop_width: 0
   stage1_crop_height: 0
   stage1_crop_share: 0.0
+  freeze_early_share: 1.0
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0
@@ -105,6 +106,7 @@ cpu:
   stage1_crop_width: 0
   stage1_crop_height: 0
   stage1_crop_share: 0.0
+  freeze_early_share: 1.0
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0
@@ -175,6 +177,7 @@ demo:
   stage1_crop_width: 0
   stage1_crop_height: 0
   stage1_crop_share: 0.0
+  freeze_early_share: 1.0
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0

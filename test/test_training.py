@@ -20,9 +20,10 @@ from structpose_ros.tools.train import add_arguments
 from structpose_ros.training import config as tc
 from structpose_ros.training import targets as tg
 from structpose_ros.training.dataset import GeometryDataset, TrainingData, collate
+from structpose_ros.training.distributed import World
 from structpose_ros.training.losses import geometry_loss, pose_loss
 from structpose_ros.training.sources import FrameSource, SourceConfig, SourceError
-from structpose_ros.training.trainer import Trainer, TrainingError
+from structpose_ros.training.trainer import FROZEN_MODULES, Trainer, TrainingError
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -460,6 +461,27 @@ def test_pose_stage_freezes_batchnorm_and_barely_moves_non_weighting_parameters(
     # Adam moves a parameter by at most ~3.2 lr per step; lr 1e-6 outside the weighting CNN.
     assert 0.0 < moved_other <= 3.2 * steps * cfg.stage2_lr_other
     assert moved_weighting > 50 * moved_other
+
+
+def test_freezing_the_early_layers_stops_them_and_their_statistics_from_that_share_on(
+        scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=2, stage2_epochs=1,
+                                    freeze_early_share=0.5, keep_checkpoints=0,
+                                    model_storage="float32")
+    result = Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False,
+                     log=lambda m: None).run()
+    halfway = load_checkpoint(tmp_path / "run" / "checkpoints" / "stage1-epoch0001.pt")
+    before, after = halfway.state_dict, load_checkpoint(result.model_path).state_dict
+    frozen = [k for k in before if k.split(".")[0] in FROZEN_MODULES]
+    assert frozen and any("running_mean" in k for k in frozen)
+    for name in frozen:   # weights and batch-norm statistics: as after epoch 1 of 2
+        assert torch.equal(before[name], after[name]), name
+    assert not torch.equal(before["layer2.0.conv1.weight"], after["layer2.0.conv1.weight"])
+    with pytest.raises(TrainingError, match="freeze_early_share .*--nproc"):
+        Trainer(cfg, _data(scene, cfg), tmp_path / "ranks", progress=False,
+                log=lambda m: None, world=World(rank=0, size=2))
+    with pytest.raises(tc.ConfigError, match="freeze_early_share must be in"):
+        cfg.replace(freeze_early_share=0.0)
 
 
 @pytest.mark.e2e

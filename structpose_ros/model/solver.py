@@ -10,9 +10,9 @@ point along its ray to the depth d minimising |R d r + t - b|^2 + lambda (d - d_
 object-space step; lambda -> inf keeps the network's depth, i.e. plain re-weighting).
 
 Both are deterministic (a fixed number of steps, float64) and differentiable, and run on one
-CPU thread (:func:`one_thread`); the robust
-solver returns the weights and camera points of its last step, which quality and covariance
-use. ``ok`` is False where any step's alignment was degenerate.
+CPU thread (:func:`one_thread`); the robust solver returns the weights and camera points of
+its last step, which quality and covariance use. ``ok`` is False where any step's alignment
+was degenerate.
 """
 
 from __future__ import annotations
@@ -65,8 +65,9 @@ def one_thread(device: torch.device) -> Iterator[None]:
 
     The solvers' operands are a few hundred 3-vectors and 3x3 matrices: waking a second
     thread costs more than it shares (a (1, 300, 3) x (3, 3) float64 product takes ~40 us on
-    two threads with OMP_WAIT_POLICY=PASSIVE against ~8 us on one), so a 160x120 robust
-    solve runs in about 2.3 ms instead of 3-5 ms. The caller's thread count is restored.
+    two threads with OMP_WAIT_POLICY=PASSIVE against ~8 us on one): the robust solver's 5
+    steps at 160x120 took 1.9-2.1 ms instead of 3.6 (README, "A smaller trunk"). The
+    caller's thread count is restored.
     """
     threads = torch.get_num_threads()
     if device.type != "cpu" or threads == 1:

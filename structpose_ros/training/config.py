@@ -85,6 +85,11 @@ class TrainConfig:
     stage1_crop_width: int = 0
     stage1_crop_height: int = 0
     stage1_crop_share: float = 0.0
+    #: Once stage 1 has run this share of its progress (in (0, 1); 1: never), the stem and
+    #: layer1 stop training, their batch-norm statistics included, for the rest of stage 1
+    #: and all of stage 2: a step skips their backward pass. One process only (not with
+    #: ``--nproc``). A lever of ``bench mapping`` (README "How long to map").
+    freeze_early_share: float = 1.0
     #: Weight of the half-resolution (1/16) depth term.
     alpha_half_depth: float = 0.5
     #: Ablation: count only cells with valid depth in L_geom (the paper trains without a mask).
@@ -191,6 +196,9 @@ class TrainConfig:
                               f"{self.model_storage!r}")
 
     def _check_crops(self) -> None:
+        if not 0 < self.freeze_early_share <= 1:
+            raise ConfigError(f"TrainConfig.freeze_early_share must be in (0, 1] (1: never "
+                              f"freeze), got {self.freeze_early_share}")
         if not 0 <= self.stage1_warmup < 1 or not 0 <= self.stage1_crop_share <= 1:
             raise ConfigError(f"TrainConfig.stage1_warmup must be in [0, 1) and "
                               f"stage1_crop_share in [0, 1], got {self.stage1_warmup} and "

@@ -101,6 +101,23 @@ def set_batchnorm_eval(net: torch.nn.Module) -> int:
     return n
 
 
+#: The trunk modules ``TrainConfig.freeze_early_share`` stops training, input first.
+FROZEN_MODULES = ("stem", "layer1")
+
+
+def freeze_early_layers(net: StructPoseNet) -> None:
+    """Take :data:`FROZEN_MODULES` out of training: no gradients, batch-norm statistics fixed.
+
+    Idempotent; call it after every ``net.train()`` (which would put their batch norm back
+    in training mode). Adam skips the parameters, whose gradients stay None.
+    """
+    for name in FROZEN_MODULES:
+        module = getattr(net, name)
+        module.eval()
+        for p in module.parameters():
+            p.requires_grad_(False)
+
+
 def lr_factor(schedule: str, progress: float, epoch: int, config: TrainConfig,
               epochs: int, warmup: float = 0.0) -> float:
     """Learning-rate multiplier at ``progress`` in [0, 1] of a stage (``epoch`` 0-based).
@@ -249,6 +266,10 @@ class Trainer:
         if tuple(data.input_size) != config.input_size:
             raise TrainingError(f"data prepared at {data.input_size}, config wants "
                                 f"{config.input_size}")
+        if config.freeze_early_share < 1 and self.world.size > 1:
+            raise TrainingError(f"TrainConfig.freeze_early_share ({config.freeze_early_share}) "
+                                f"trains in one process only, not on {self.world.size} ranks: "
+                                "leave it at 1 with --nproc")
         if config.batch_size % self.world.size:
             raise TrainingError(f"batch_size {config.batch_size} (the global batch) does not "
                                 f"split into {self.world.size} equal shares, one per rank")
@@ -549,8 +570,7 @@ class Trainer:
                     group["lr"] = group["base_lr"] * factor
                 lr = opt.param_groups[0]["lr"]
                 batch = {key: v.to(self.device) for key, v in batch.items()}
-                if stage == 1 and progress < cfg.stage1_crop_share:
-                    batch = self._crop(batch, epoch, k)
+                batch = self._at_progress(net, stage, progress, batch, epoch, k)
                 row = self._mean_row(self.step(model, net, opt, stage, batch))
                 now = time.perf_counter()   # the budget counts loading and bookkeeping too
                 dt, t_last = now - t_last, now
@@ -591,6 +611,21 @@ class Trainer:
         if epochs == 0 or start >= epochs:
             epochs_run[stage] = epoch
             self._save_epoch(net, opt, stage, epoch, True, elapsed, epochs_run)
+
+    def _at_progress(self, net: StructPoseNet, stage: int, progress: float,
+                     batch: dict[str, torch.Tensor], epoch: int, k: int
+                     ) -> dict[str, torch.Tensor]:
+        """The batch a step at ``progress`` of ``stage`` trains on, the network readied for it.
+
+        The batch is cropped early in stage 1 (``stage1_crop_share``); the early layers are
+        frozen from ``freeze_early_share`` on.
+        """
+        cfg = self.config
+        if cfg.freeze_early_share < 1 and (stage == 2 or progress >= cfg.freeze_early_share):
+            freeze_early_layers(net)
+        if stage == 1 and progress < cfg.stage1_crop_share:
+            return self._crop(batch, epoch, k)
+        return batch
 
     def _crop(self, batch: dict[str, torch.Tensor], epoch: int, k: int
               ) -> dict[str, torch.Tensor]:
