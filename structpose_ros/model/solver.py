@@ -87,9 +87,10 @@ def _reweighted(A: torch.Tensor, B: torch.Tensor, w: torch.Tensor, R: torch.Tens
     eye = torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R)
     inv_c2 = 1.0 / config.scale_m ** 2
     finite_prior = math.isfinite(config.depth_prior)
-    depth_net = A[..., 2]
-    rays = A / A[..., 2:3].clamp_min(1e-9) if finite_prior else A
-    ray_norm2 = (rays * rays).sum(-1)
+    if finite_prior:
+        depth_net = A[..., 2]
+        rays = A / A[..., 2:3].clamp_min(1e-9)
+        ray_norm2 = (rays * rays).sum(-1)
     w_step = w
     for _ in range(config.iterations):
         # Failed elements continue from the identity so no NaN reaches the next step's

@@ -196,9 +196,6 @@ class TrainConfig:
                               f"{self.model_storage!r}")
 
     def _check_crops(self) -> None:
-        if not 0 < self.freeze_early_share <= 1:
-            raise ConfigError(f"TrainConfig.freeze_early_share must be in (0, 1] (1: never "
-                              f"freeze), got {self.freeze_early_share}")
         if not 0 <= self.stage1_warmup < 1 or not 0 <= self.stage1_crop_share <= 1:
             raise ConfigError(f"TrainConfig.stage1_warmup must be in [0, 1) and "
                               f"stage1_crop_share in [0, 1], got {self.stage1_warmup} and "
@@ -211,6 +208,9 @@ class TrainConfig:
                               f"within the input size {self.input_size}, got {crop}")
 
     def _check_ranges(self) -> None:
+        if not 0 < self.freeze_early_share <= 1:
+            raise ConfigError(f"TrainConfig.freeze_early_share must be in (0, 1] (1: never "
+                              f"freeze), got {self.freeze_early_share}")
         positive = ("batch_size", "stage1_lr_step_epochs")
         for name in positive:
             if getattr(self, name) < 1:
