@@ -146,7 +146,7 @@ def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_pose
     assert stored["frames"] == 4 and isinstance(stored["check"]["passed"], bool)
     assert stored["format"] == 2 and stored["float_modules"][:3] == list(FLOAT_MODULES)
 
-    f32 = Relocalizer(ckpt, device="cpu")
+    f32 = Relocalizer(ckpt, device="cpu", precision="float32")
     runs = [Relocalizer(ckpt, device="cpu", precision="int8") for _ in range(2)]
     rgb = np.random.default_rng(1).integers(0, 256, (48, 64, 3), dtype=np.uint8)
     a, b, c = (r.predict(rgb, f32.camera.K) for r in (f32, *runs))
@@ -187,6 +187,20 @@ def test_float_module_search_keeps_the_module_that_lowers_the_excess_most_until_
     assert keep == [] and excess == 2.0   # nothing helps: nothing kept float
 
 
+def test_float_module_search_keeps_the_scene_branch_whole_where_no_single_module_helps_enough():
+    from structpose_ros.evaluation.quantisation import choose_float_modules
+    from structpose_ros.model.quantize import GROUPS, float_modules
+
+    branch = GROUPS["scene_branch"]
+
+    def trial(names):   # each branch module removes a quarter of the excess, only together
+        return 0.9 if set(branch) <= set(names) else 1.5 - 0.01 * len(names)
+
+    keep, excess = choose_float_modules(trial, max_float=1, log=lambda _m: None)
+    assert keep == list(branch) and excess == 0.9   # one round: the group counts once
+    assert float_modules(["scene_branch"])[-len(branch):] == branch
+
+
 def test_calibration_frames_are_spread_and_the_search_frames_spread_over_the_rest(tmp_path):
     from tiny_scene import write_tiny_scene
 
@@ -220,6 +234,25 @@ def test_an_old_calibration_without_its_module_list_keeps_the_heads_outputs_floa
     assert QuantisedMaps(net, old).float_modules == FLOAT_MODULES
     kept = calibrate(net, [torch.rand(1, 3, 48, 64)], FLOAT_MODULES + ("layer4",))
     assert QuantisedMaps(net, kept).float_modules[-1] == "layer4"
+
+
+@needs_avx2
+def test_int8_is_checked_against_float32_where_the_stored_check_passed(tmp_path):
+    from conftest import make_checkpoint
+
+    from structpose_ros.evaluation.quantisation import float32_reference, quantise
+    from structpose_ros.model.checkpoint import load_checkpoint
+    from structpose_ros.model.quantize import CHECKPOINT_KEY, calibrate
+    from structpose_ros.model.relocalizer import Relocalizer
+
+    ckpt = load_checkpoint(make_checkpoint(tmp_path / "tiny.pt", 64, 48))
+    ckpt.extra[CHECKPOINT_KEY] = {**calibrate(ckpt.build_network(), [torch.rand(1, 3, 48, 64)]),
+                                  "check": {"passed": True}}
+    assert Relocalizer(ckpt, "cpu", log=lambda _m: None).precision == "int8"   # auto's choice
+    reference = float32_reference(ckpt)
+    assert reference.precision == "float32" and reference._int8 is None
+    with pytest.raises(ValueError, match="float32 reference, got int8"):
+        quantise(Relocalizer(ckpt, "cpu", precision="int8"), [], [None])
 
 
 def test_an_unknown_float_module_is_a_one_line_error_naming_it(tmp_path, tiny_checkpoint):

@@ -17,12 +17,13 @@ from typing import Any, Callable
 import numpy as np
 
 from structpose_ros.evaluation.metrics import pose_agreement
+from structpose_ros.model.checkpoint import Checkpoint
 from structpose_ros.model.precision import INT8_TOLERANCE
-from structpose_ros.model.quantize import CHECKPOINT_KEY, MODULES, calibrate, float_modules
+from structpose_ros.model.quantize import CHECKPOINT_KEY, GROUPS, MODULES, calibrate, float_modules
 from structpose_ros.model.relocalizer import Relocalizer
 from structpose_ros.training.sources import FrameSource, SourceFrame
 
-#: Modules :func:`choose_float_modules` may keep float32 beyond the heads' outputs.
+#: Rounds in which :func:`choose_float_modules` may keep a module or group float32.
 MAX_FLOAT = 3
 
 
@@ -48,6 +49,16 @@ def calibration_and_search_frames(source: FrameSource, calibration: int, search:
     rest = [i for i in range(len(source)) if i not in taken]
     second = [rest[i] for i in even_picks(len(rest), search)]
     return [source.get(i) for i in first], [source.get(i) for i in second]
+
+
+def float32_reference(checkpoint: Checkpoint) -> Relocalizer:
+    """The float32 model int8 is calibrated from and checked against (CPU, eager).
+
+    Named float32, not ``auto``: a checkpoint whose stored int8 check passed would otherwise
+    give its int8 network, and a new calibration would be checked against the old one.
+    """
+    return Relocalizer(checkpoint, "cpu", channels_last=False, precision="float32",
+                       log=lambda _m: None)
 
 
 def check(reference_model: Relocalizer, int8: Relocalizer, frames: list[SourceFrame],
@@ -86,21 +97,27 @@ def choose_float_modules(trial: Callable[[list[str]], float], max_float: int = M
     """Greedy choice of the modules kept float32: (modules, their excess).
 
     ``trial(modules)`` is the excess (:func:`check`) with ``modules`` kept float32 besides
-    the heads' outputs. From none, each round keeps float32 the module that lowers the excess
-    most, until it is <= 1, no module lowers it, or ``max_float`` are kept.
+    the heads' outputs. From none, each round keeps float32 the module or group
+    (:data:`~structpose_ros.model.quantize.GROUPS`, all its modules at once) that lowers the
+    excess most, until it is <= 1, nothing lowers it, or ``max_float`` rounds have kept one.
     """
     keep: list[str] = []
     best = trial(keep)
     log(f"  heads' outputs float32: excess {best:.2f}")
-    while best > 1.0 and len(keep) < max_float:
-        scores = {m: trial(keep + [m]) for m in MODULES if m not in keep}
-        module = min(scores, key=lambda m: scores[m])
-        log("  + " + ", ".join(f"{m} {s:.2f}" for m, s in scores.items()))
-        if scores[module] >= best:
+    for _ in range(max_float):
+        if best <= 1.0:
             break
-        keep.append(module)
-        best = scores[module]
-        log(f"  keep {module} float32: excess {best:.2f}")
+        options = {m: [m] for m in MODULES if m not in keep}
+        options.update({g: [m for m in members if m not in keep]
+                        for g, members in GROUPS.items() if not set(members) <= set(keep)})
+        scores = {name: trial(keep + added) for name, added in options.items()}
+        choice = min(scores, key=lambda n: scores[n])
+        log("  + " + ", ".join(f"{n} {s:.2f}" for n, s in scores.items()))
+        if scores[choice] >= best:
+            break
+        keep += options[choice]
+        best = scores[choice]
+        log(f"  keep {choice} float32: excess {best:.2f}")
     return keep, best
 
 
@@ -114,6 +131,9 @@ def quantise(model: Relocalizer, train: list[SourceFrame], held: list[SourceFram
     None chooses them on the posed ``search`` frames; checks on the posed ``held`` frames.
     ``model.checkpoint.extra`` holds the calibration afterwards. ValueError without frames.
     """
+    if model.precision != "float32":
+        raise ValueError(f"int8 is calibrated from a float32 reference, got {model.precision} "
+                         "(see float32_reference)")
     if not held:
         raise ValueError("no posed near-path validation frame to check int8 on")
     images = [model.prepare(f.rgb, f.K)[0] for f in train]
@@ -154,4 +174,4 @@ def describe(calibration: dict[str, Any], kept: list[str], source: str) -> str:
 
 
 __all__ = ["MAX_FLOAT", "calibration_and_search_frames", "check", "choose_float_modules",
-           "describe", "even_picks", "quantise"]
+           "describe", "even_picks", "float32_reference", "quantise"]

@@ -5,8 +5,9 @@ on fbgemm/oneDNN kernels (x86 with AVX2; VNNI and AMX speed them up further). Th
 final 1x1 convolutions (:data:`FLOAT_MODULES`) take int8 features but compute in float32, so
 that scene coordinates and depth are not rounded to 256 levels; the sigmoids, the depth, the
 weighting CNN and the solvers stay float32 / float64 (:meth:`StructPoseNet.from_maps`). A
-calibration may keep more of the image part float32 (any of :data:`MODULES`, whole):
-``structpose quantize`` chooses them where the heads alone move poses too far.
+calibration may keep more of the image part float32 (any of :data:`MODULES`, whole, or a
+group of them, :data:`GROUPS`): ``structpose quantize`` chooses them where the heads alone
+move poses too far.
 
 Quantisation needs each activation's range, observed on real frames: :func:`calibrate`
 runs :data:`CALIBRATION_FRAMES` frames through the observed network and returns the
@@ -39,6 +40,9 @@ FLOAT_MODULES = ("scene_head.4", "depth_head8.4", "depth_head16.4")
 #: The image part's modules, input to output, that a calibration may keep float32 whole.
 MODULES = ("stem", "layer1", "layer2", "layer3", "layer4", "up16", "up8", "scene_head",
            "depth_head8", "depth_head16")
+#: Groups a calibration may keep float32 as one choice: ``scene_branch``, every module the
+#: scene coordinates pass through (the depth branch, layer3 to the depth heads, stays int8).
+GROUPS = {"scene_branch": ("stem", "layer1", "layer2", "scene_head")}
 ENGINE = "x86"
 
 
@@ -86,11 +90,15 @@ class _ImageMaps(nn.Module):
 
 
 def float_modules(names: Iterable[str]) -> tuple[str, ...]:
-    """:data:`FLOAT_MODULES` and ``names`` (each one of :data:`MODULES`), in network order."""
-    names = list(names)
+    """:data:`FLOAT_MODULES` and ``names``, in network order.
+
+    Each name is one of :data:`MODULES` or of :data:`GROUPS` (which stands for its modules).
+    """
+    names = [m for n in names for m in GROUPS.get(n, (n,))]
     unknown = [n for n in names if n not in MODULES]
     if unknown:
-        raise QuantisationError(f"float module {unknown[0]!r} is none of {', '.join(MODULES)}")
+        raise QuantisationError(f"float module {unknown[0]!r} is none of "
+                                f"{', '.join(MODULES + tuple(GROUPS))}")
     return FLOAT_MODULES + tuple(n for n in MODULES if n in names)
 
 
@@ -181,5 +189,5 @@ class QuantisedMaps:
         return scene, torch.sigmoid(logit8), torch.sigmoid(logit16)
 
 
-__all__ = ["CALIBRATION_FRAMES", "CHECKPOINT_KEY", "FLOAT_MODULES", "MODULES",
+__all__ = ["CALIBRATION_FRAMES", "CHECKPOINT_KEY", "FLOAT_MODULES", "GROUPS", "MODULES",
            "QuantisationError", "QuantisedMaps", "calibrate", "float_modules", "passed_check"]

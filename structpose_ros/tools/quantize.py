@@ -12,8 +12,10 @@ AVX2 CPU without bf16 units only when the check passed
 Which modules stay float32 (``--float-modules``): ``auto`` (default) starts from the heads'
 output convolutions and, while int8 moves poses beyond the tolerance on ``--search-frames``
 other training frames, keeps float32 the one module of
-:data:`structpose_ros.model.quantize.MODULES` that brings the worst figure closest to it
-(at most ``--max-float`` modules; :mod:`structpose_ros.evaluation.quantisation`). The
+:data:`structpose_ros.model.quantize.MODULES`, or the one group of
+:data:`structpose_ros.model.quantize.GROUPS` (``scene_branch``: every module the scene
+coordinates pass through), that brings the worst figure closest to it (at most
+``--max-float`` rounds; :mod:`structpose_ros.evaluation.quantisation`). The
 choice is made on training frames, so the check on the validation frames judges it on
 frames it never saw.
 """
@@ -30,7 +32,7 @@ from structpose_ros.tools.options import add_bag_arguments, bag_config_from_args
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``structpose quantize``."""
     from structpose_ros.evaluation.quantisation import MAX_FLOAT
-    from structpose_ros.model.quantize import CALIBRATION_FRAMES, MODULES
+    from structpose_ros.model.quantize import CALIBRATION_FRAMES, GROUPS, MODULES
 
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("source", type=Path, metavar="SCENE_OR_BAG",
@@ -42,12 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--float-modules", default="auto", metavar="auto|none|M1,M2",
                         help="modules kept float32 besides the heads' outputs: 'auto' chooses "
                              "them on training frames, 'none', or a list of "
-                             f"{', '.join(MODULES)} (default %(default)s)")
+                             f"{', '.join(MODULES + tuple(GROUPS))} (default %(default)s)")
     parser.add_argument("--search-frames", type=int, default=CALIBRATION_FRAMES,
                         help="training frames (not calibrated on) that 'auto' chooses on "
                              "(default %(default)s)")
     parser.add_argument("--max-float", type=int, default=MAX_FLOAT,
-                        help="most modules 'auto' keeps float32 (default %(default)s)")
+                        help="most rounds in which 'auto' keeps a module or group float32 "
+                             "(default %(default)s)")
     parser.add_argument("--write", action="store_true",
                         help="store the calibration and its check in the checkpoint")
     add_bag_arguments(parser)
@@ -72,17 +75,16 @@ def run(args: argparse.Namespace) -> int:
     from structpose_ros.evaluation.quantisation import (
         calibration_and_search_frames,
         describe,
+        float32_reference,
         quantise,
     )
     from structpose_ros.model.checkpoint import CheckpointError, load_checkpoint, update_extra
     from structpose_ros.model.quantize import CHECKPOINT_KEY
-    from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.training.sources import FrameSource, SourceConfig
 
     try:
         keep = _float_request(args.float_modules)
-        f32 = Relocalizer(load_checkpoint(args.checkpoint), "cpu", channels_last=False,
-                          log=lambda _m: None)
+        f32 = float32_reference(load_checkpoint(args.checkpoint))
         search_n = args.search_frames if keep is None else 0
         config = SourceConfig(split="train", bag=bag_config_from_args(args), depth="ignore")
         training = FrameSource(args.source, replace(config, holdout="exclude"),

@@ -120,12 +120,12 @@ def _calibrate_int8(args: argparse.Namespace, model: Path) -> None:
     from structpose_ros.evaluation.quantisation import (
         calibration_and_search_frames,
         describe,
+        float32_reference,
         quantise,
     )
     from structpose_ros.model.checkpoint import load_checkpoint, update_extra
     from structpose_ros.model.precision import INT8_FLAG, cpu_flags
     from structpose_ros.model.quantize import CALIBRATION_FRAMES, CHECKPOINT_KEY
-    from structpose_ros.model.relocalizer import Relocalizer
     from structpose_ros.training.sources import FrameSource
 
     if INT8_FLAG not in cpu_flags():
@@ -134,8 +134,7 @@ def _calibrate_int8(args: argparse.Namespace, model: Path) -> None:
         return
     config = replace(source_config_from_args(args), depth="ignore")
     try:
-        f32 = Relocalizer(load_checkpoint(model), "cpu", channels_last=False,
-                          log=lambda _m: None)
+        f32 = float32_reference(load_checkpoint(model))
         train, search = calibration_and_search_frames(FrameSource(
             args.source, replace(config, holdout="exclude")), CALIBRATION_FRAMES,
             CALIBRATION_FRAMES)
