@@ -148,6 +148,39 @@ def test_trigger_without_frames_says_no_image_arrived(stack_node):
     assert res is not None and not res.success and "no image arrived" in res.message
 
 
+def test_the_trigger_service_ends_its_thread_before_its_node_is_destroyed():
+    ros_env()
+    import rclpy
+    from std_srvs.srv import Trigger
+
+    from structpose_ros.node.trigger import TriggerService
+
+    host = rclpy.create_node("trigger_host", namespace=unique_namespace("trigger"))
+    calls = []
+
+    def handler(request, response):
+        calls.append(threading.current_thread().name)
+        response.success, response.message = True, "served"
+        return response
+
+    service = TriggerService(host, handler)
+    try:
+        client = host.create_client(Trigger, service.name)
+        assert client.wait_for_service(timeout_sec=10)
+        future = client.call_async(Trigger.Request())
+        rclpy.spin_until_future_complete(host, future, timeout_sec=10)
+        assert future.result().message == "served" and calls == ["relocalize-trigger"]
+        helper = service.node.get_name()
+        service.destroy()
+        assert not service._thread.is_alive()   # joined, then the helper node destroyed
+        deadline = time.monotonic() + 10   # the graph learns of the destroyed node over DDS
+        while helper in host.get_node_names():
+            assert time.monotonic() < deadline, "the helper node was not destroyed"
+            time.sleep(0.05)
+    finally:
+        host.destroy_node()
+
+
 def test_measured_depth_reaches_the_pose_and_frames_without_depth_fall_back(stack_node,
                                                                              relocalizer):
     _, client, ns = stack_node

@@ -23,12 +23,11 @@ from structpose_ros.msgs import topics as tp
 Handler = Callable[[Trigger.Request, Trigger.Response], Trigger.Response]
 
 
-def spin_quietly(executor: SingleThreadedExecutor) -> None:
-    """Spin until shutdown (Ctrl-C, SIGTERM or the executor's own) without a traceback."""
-    try:
-        executor.spin()
-    except ExternalShutdownException:
-        pass
+#: How long the helper's executor waits for work before looking at its stop flag (s).
+SPIN_PERIOD_S = 0.1
+#: How long destroy() waits for the helper's thread (a Trigger call in flight is answered
+#: at once when the node stops, see Relocalization.deactivate).
+STOP_TIMEOUT_S = 5.0
 
 
 class TriggerService:
@@ -43,15 +42,35 @@ class TriggerService:
             Trigger, f"{node.get_fully_qualified_name()}/{tp.TRIGGER_INITIAL_POSE}", handler)
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(self.node)
-        threading.Thread(target=spin_quietly, args=(self.executor,),
-                         name="relocalize-trigger", daemon=True).start()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name="relocalize-trigger",
+                                        daemon=True)
+        self._thread.start()
 
     @property
     def name(self) -> str:
         """The service's name."""
         return str(self.service.srv_name)
 
+    def _spin(self) -> None:
+        """Serve until :meth:`destroy` or shutdown (Ctrl-C, SIGTERM), without a traceback."""
+        try:
+            while not self._stop.is_set() and self.node.context.ok():
+                self.executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+        except ExternalShutdownException:
+            pass
+
     def destroy(self) -> None:
-        """Stop the thread and the helper node."""
-        self.executor.shutdown(timeout_sec=1.0)
+        """Stop the thread, then the executor and the helper node, in that order.
+
+        Jazzy's ``Executor.shutdown`` does not wait for a spin in another thread, and
+        destroying what that thread waits on crashed the process at exit (a segmentation
+        fault, now and then, on a loaded host); so the thread ends first.
+        """
+        self._stop.set()
+        self.executor.wake()
+        self._thread.join(timeout=STOP_TIMEOUT_S)
+        if self._thread.is_alive():   # inside a callback still: the process's exit frees them
+            return
+        self.executor.shutdown(timeout_sec=0.0)
         self.node.destroy_node()
