@@ -187,7 +187,7 @@ def test_float_module_search_keeps_the_module_that_lowers_the_excess_most_until_
     assert keep == [] and excess == 2.0   # nothing helps: nothing kept float
 
 
-def test_float_module_search_keeps_the_scene_branch_whole_where_no_single_module_helps_enough():
+def test_float_module_search_keeps_the_scene_branch_whole_where_no_single_module_passes():
     from structpose_ros.evaluation.quantisation import choose_float_modules
     from structpose_ros.model.quantize import GROUPS, float_modules
 
@@ -198,6 +198,12 @@ def test_float_module_search_keeps_the_scene_branch_whole_where_no_single_module
 
     keep, excess = choose_float_modules(trial, max_float=1, log=lambda _m: None)
     assert keep == list(branch) and excess == 0.9   # one round: the group counts once
+
+    def layer3_passes(names):   # a single module that passes beats a group that passes lower
+        return 0.95 if names == ["layer3"] else trial(names)
+
+    keep, excess = choose_float_modules(layer3_passes, max_float=1, log=lambda _m: None)
+    assert keep == ["layer3"] and excess == 0.95
     assert float_modules(["scene_branch"])[-len(branch):] == branch
 
 

@@ -97,9 +97,11 @@ def choose_float_modules(trial: Callable[[list[str]], float], max_float: int = M
     """Greedy choice of the modules kept float32: (modules, their excess).
 
     ``trial(modules)`` is the excess (:func:`check`) with ``modules`` kept float32 besides
-    the heads' outputs. From none, each round keeps float32 the module or group
-    (:data:`~structpose_ros.model.quantize.GROUPS`, all its modules at once) that lowers the
-    excess most, until it is <= 1, nothing lowers it, or ``max_float`` rounds have kept one.
+    the heads' outputs. From none, each round keeps float32 a module or a group
+    (:data:`~structpose_ros.model.quantize.GROUPS`, all its modules at once): of those that
+    pass (excess <= 1) the one with the fewest modules (the faster int8 network), else the
+    one that lowers the excess most; until it passes, nothing lowers it, or ``max_float``
+    rounds have kept one.
     """
     keep: list[str] = []
     best = trial(keep)
@@ -111,7 +113,9 @@ def choose_float_modules(trial: Callable[[list[str]], float], max_float: int = M
         options.update({g: [m for m in members if m not in keep]
                         for g, members in GROUPS.items() if not set(members) <= set(keep)})
         scores = {name: trial(keep + added) for name, added in options.items()}
-        choice = min(scores, key=lambda n: scores[n])
+        passing = [n for n in scores if scores[n] <= 1.0]
+        choice = (min(passing, key=lambda n: (len(options[n]), scores[n])) if passing
+                  else min(scores, key=lambda n: scores[n]))
         log("  + " + ", ".join(f"{n} {s:.2f}" for n, s in scores.items()))
         if scores[choice] >= best:
             break

@@ -11,11 +11,12 @@ AVX2 CPU without bf16 units only when the check passed
 
 Which modules stay float32 (``--float-modules``): ``auto`` (default) starts from the heads'
 output convolutions and, while int8 moves poses beyond the tolerance on ``--search-frames``
-other training frames, keeps float32 the one module of
-:data:`structpose_ros.model.quantize.MODULES`, or the one group of
+other training frames, keeps float32 one module of
+:data:`structpose_ros.model.quantize.MODULES` or one group of
 :data:`structpose_ros.model.quantize.GROUPS` (``scene_branch``: every module the scene
-coordinates pass through), that brings the worst figure closest to it (at most
-``--max-float`` rounds; :mod:`structpose_ros.evaluation.quantisation`). The
+coordinates pass through): of those that pass, the one with the fewest modules, else the
+one that brings the worst figure closest to the tolerance (at most ``--max-float`` rounds;
+:func:`structpose_ros.evaluation.quantisation.choose_float_modules`). The
 choice is made on training frames, so the check on the validation frames judges it on
 frames it never saw.
 """
