@@ -193,7 +193,7 @@ def test_float_module_search_keeps_the_scene_branch_whole_where_no_single_module
 
     branch = GROUPS["scene_branch"]
 
-    def trial(names):   # each branch module removes a quarter of the excess, only together
+    def trial(names):   # the branch passes only whole; single modules barely help
         return 0.9 if set(branch) <= set(names) else 1.5 - 0.01 * len(names)
 
     keep, excess = choose_float_modules(trial, max_float=1, log=lambda _m: None)
