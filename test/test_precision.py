@@ -205,6 +205,8 @@ def test_float_module_search_keeps_the_scene_branch_whole_where_no_single_module
     keep, excess = choose_float_modules(layer3_passes, max_float=1, log=lambda _m: None)
     assert keep == ["layer3"] and excess == 0.95
     assert float_modules(["scene_branch"])[-len(branch):] == branch
+    from structpose_ros.tools.quantize import _float_request
+    assert _float_request("scene_branch,layer3") == [*branch[:3], "layer3", branch[3]]
 
 
 def test_calibration_frames_are_spread_and_the_search_frames_spread_over_the_rest(tmp_path):

@@ -58,14 +58,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _float_request(value: str) -> list[str] | None:
-    """``--float-modules``: None for auto, else the named modules (checked)."""
-    from structpose_ros.model.quantize import float_modules
+    """``--float-modules``: None for auto, else the named modules, checked.
+
+    A group comes back as its modules, as ``auto`` reports and stores them.
+    """
+    from structpose_ros.model.quantize import FLOAT_MODULES, float_modules
 
     if value == "auto":
         return None
     names = [] if value == "none" else [n.strip() for n in value.split(",") if n.strip()]
-    float_modules(names)   # QuantisationError naming an unknown module
-    return names
+    return list(float_modules(names)[len(FLOAT_MODULES):])   # QuantisationError: unknown
 
 
 def run(args: argparse.Namespace) -> int:
