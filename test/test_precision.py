@@ -11,6 +11,8 @@ from ros_support import REPO
 from structpose_ros.model.precision import PrecisionError, cpu_flags, resolve_precision
 
 CPU = torch.device("cpu")
+#: Intrinsics of a 64x48 network input (pixels), for calibrations on random images.
+K = torch.tensor([[[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]]])
 
 
 def test_auto_takes_bfloat16_only_where_the_cpu_has_bf16_units():
@@ -144,7 +146,8 @@ def test_quantize_stores_a_calibration_that_gives_close_and_repeatable_int8_pose
     assert "choosing the float32 modules on 6 training frames" in res.stdout
     stored = load_checkpoint(ckpt).extra[CHECKPOINT_KEY]
     assert stored["frames"] == 4 and isinstance(stored["check"]["passed"], bool)
-    assert stored["format"] == 2 and stored["float_modules"][:3] == list(FLOAT_MODULES)
+    assert stored["format"] == 3 and stored["float_modules"][:3] == list(FLOAT_MODULES)
+    assert isinstance(stored["weight_observers"], dict)
 
     f32 = Relocalizer(ckpt, device="cpu", precision="float32")
     runs = [Relocalizer(ckpt, device="cpu", precision="int8") for _ in range(2)]
@@ -229,19 +232,53 @@ def test_calibration_frames_are_spread_and_the_search_frames_spread_over_the_res
 
 
 @needs_avx2
-def test_an_old_calibration_without_its_module_list_keeps_the_heads_outputs_float(tmp_path):
+def test_old_calibrations_keep_the_heads_outputs_and_the_weighting_cnn_float(tmp_path):
     from conftest import make_checkpoint
 
     from structpose_ros.model.checkpoint import load_checkpoint
-    from structpose_ros.model.quantize import FLOAT_MODULES, QuantisedMaps, calibrate
+    from structpose_ros.model.quantize import (
+        FLOAT_MODULES,
+        WEIGHT_NET,
+        QuantisationError,
+        QuantisedMaps,
+        calibrate,
+    )
 
     net = load_checkpoint(make_checkpoint(tmp_path / "tiny.pt", 64, 48)).build_network()
-    old = calibrate(net, [torch.rand(1, 3, 48, 64)])
+    frames = [(torch.rand(1, 3, 48, 64), K)]
+    new = calibrate(net, frames)
+    assert QuantisedMaps(net, new).weight_net is not None   # format 3: int8 weighting CNN
+    old = calibrate(net, frames)
     old["format"] = 1
-    del old["float_modules"]
-    assert QuantisedMaps(net, old).float_modules == FLOAT_MODULES
-    kept = calibrate(net, [torch.rand(1, 3, 48, 64)], FLOAT_MODULES + ("layer4",))
-    assert QuantisedMaps(net, kept).float_modules[-1] == "layer4"
+    del old["float_modules"], old["weight_observers"]
+    assert QuantisedMaps(net, old).float_modules == FLOAT_MODULES + (WEIGHT_NET,)
+    assert QuantisedMaps(net, old).weight_net is None
+    kept = calibrate(net, frames, FLOAT_MODULES + ("layer4",))
+    kept["format"] = 2
+    assert QuantisedMaps(net, kept).float_modules[-2:] == ("layer4", WEIGHT_NET)
+    kept["format"] = 3
+    del kept["weight_observers"]
+    with pytest.raises(QuantisationError, match="no ranges for weighting CNN"):
+        QuantisedMaps(net, kept)
+
+
+@needs_avx2
+def test_the_int8_weighting_cnn_gives_the_float32_weights_to_within_its_rounding(tmp_path):
+    from conftest import make_checkpoint
+
+    from structpose_ros.model.checkpoint import load_checkpoint
+    from structpose_ros.model.quantize import QuantisedMaps, calibrate
+
+    net = load_checkpoint(make_checkpoint(tmp_path / "tiny.pt", 64, 48)).build_network().eval()
+    images = [torch.rand(1, 3, 48, 64, generator=torch.Generator().manual_seed(i))
+              for i in range(4)]
+    maps = QuantisedMaps(net, calibrate(net, [(i, K) for i in images[:3]]))
+    with torch.no_grad():
+        int8 = maps.outputs(images[3], K)
+        scene_centred = int8.scene_coords - net.scene_mean.view(1, 3, 1, 1)
+        reference = net.weigh(scene_centred, int8.cam_coords)   # float32, the same points
+    moved = (int8.weights - reference).abs()
+    assert 0 < float(moved.max()) < 0.05
 
 
 @needs_avx2
@@ -254,7 +291,8 @@ def test_int8_is_checked_against_float32_where_the_stored_check_passed(tmp_path)
     from structpose_ros.model.relocalizer import Relocalizer
 
     ckpt = load_checkpoint(make_checkpoint(tmp_path / "tiny.pt", 64, 48))
-    ckpt.extra[CHECKPOINT_KEY] = {**calibrate(ckpt.build_network(), [torch.rand(1, 3, 48, 64)]),
+    frames = [(torch.rand(1, 3, 48, 64), K)]
+    ckpt.extra[CHECKPOINT_KEY] = {**calibrate(ckpt.build_network(), frames),
                                   "check": {"passed": True}}
     assert Relocalizer(ckpt, "cpu", log=lambda _m: None).precision == "int8"   # auto's choice
     reference = float32_reference(ckpt)

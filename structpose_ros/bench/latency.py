@@ -15,7 +15,8 @@ trained model at its own input size on up to ``--frames`` test frames in each pr
 prints the pose agreement with float32 (median and max position / rotation difference) and
 the change in median error, where each precision's predict time goes (resize, network,
 solver, confidence figures, the rest), and the claim that the fastest predicts in at most
-:data:`PREDICT_TARGET_MS` (PASS/FAIL). A map set file for ``--checkpoint``
+:data:`PREDICT_TARGET_MS` (PASS/FAIL; the mean over the frames after ``--warmup`` untimed
+predicts). A map set file for ``--checkpoint``
 (:mod:`structpose_ros.pipeline.map_set`) gives instead the cost of its maps: the median
 predict time on those frames with the first 1, 2, ... maps answering, and the resident
 memory each map adds as it loads.
@@ -117,14 +118,14 @@ def _time_int8(net: StructPoseNet, image: torch.Tensor, K: torch.Tensor, repeats
     from structpose_ros.model.network import align
     from structpose_ros.model.quantize import QuantisedMaps, calibrate
 
-    maps = QuantisedMaps(net, calibrate(net, [torch.rand_like(image) for _ in range(2)]))
+    maps = QuantisedMaps(net, calibrate(net, [(torch.rand_like(image), K) for _ in range(2)]))
     samples: dict[str, list[float]] = {s: [] for s in ("encoder", "weighting", "kabsch")}
     with torch.inference_mode():
         for i in range(warmup + repeats):
             t0 = time.perf_counter()
             scene_c, prox, prox_half = maps(image)
             t1 = time.perf_counter()
-            out = net.from_maps(scene_c, prox, prox_half, K)
+            out = net.from_maps(scene_c, prox, prox_half, K, weight_net=maps.weight_net)
             t2 = time.perf_counter()
             align(out)
             t3 = time.perf_counter()
@@ -297,6 +298,8 @@ def agreement_table(args: LatencyOptions, precisions: list[str]) -> str:
         except QuantisationError as refusal:
             lines_skipped.append(f"  {p}: not measured: {refusal}")
             continue
+        for f in frames[:args.warmup]:   # first calls set up kernels: not the predict time
+            reloc.predict(f.rgb, f.K)
         t0 = time.perf_counter()
         poses = [reloc.predict(f.rgb, f.K).pose_cam_to_world for f in frames]
         results[p] = (poses, (time.perf_counter() - t0) / len(frames) * 1e3)

@@ -15,6 +15,7 @@ from dataclasses import asdict
 from typing import Any, Callable
 
 import numpy as np
+import torch
 
 from structpose_ros.evaluation.metrics import pose_agreement
 from structpose_ros.model.checkpoint import Checkpoint
@@ -140,7 +141,8 @@ def quantise(model: Relocalizer, train: list[SourceFrame], held: list[SourceFram
                          "(see float32_reference)")
     if not held:
         raise ValueError("no posed near-path validation frame to check int8 on")
-    images = [model.prepare(f.rgb, f.K)[0] for f in train]
+    inputs = [model.prepare(f.rgb, f.K) for f in train]
+    images = [(image, torch.from_numpy(K)[None]) for image, K in inputs]
     ckpt = model.checkpoint
 
     def int8_with(names: list[str]) -> Relocalizer:

@@ -219,14 +219,17 @@ class StructPoseNet(nn.Module):
         return (self.scene_head(l2), torch.sigmoid(self.depth_head8(d8)),
                 torch.sigmoid(self.depth_head16(d16)))
 
-    def weigh(self, scene_centred: torch.Tensor, cam_coords: torch.Tensor) -> torch.Tensor:
+    def weigh(self, scene_centred: torch.Tensor, cam_coords: torch.Tensor,
+              weight_net: nn.Module | None = None) -> torch.Tensor:
         """Weights (B, 1, h, w) in [0, 1] from the 6-channel correspondence map.
 
         The scene half of the input is mean-centred (what the head regresses) rather than in
         absolute world metres, so that the weighting does not depend on where the scene's
-        origin happens to be; the information is the same.
+        origin happens to be; the information is the same. ``weight_net`` replaces the
+        weighting CNN (its int8 version, :mod:`structpose_ros.model.quantize`).
         """
-        return torch.sigmoid(self.weight_net(torch.cat([scene_centred, cam_coords], dim=1)))
+        net = self.weight_net if weight_net is None else weight_net
+        return torch.sigmoid(net(torch.cat([scene_centred, cam_coords], dim=1)))
 
     def maps(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The heads' maps of an image batch: what the geometry stage trains (:meth:`heads`)."""
@@ -239,17 +242,18 @@ class StructPoseNet(nn.Module):
         return self.from_maps(*self.maps(image), K_input)
 
     def from_maps(self, scene_centred: torch.Tensor, prox: torch.Tensor,
-                  prox_half: torch.Tensor, K_input: torch.Tensor) -> NetworkOutput:
+                  prox_half: torch.Tensor, K_input: torch.Tensor,
+                  weight_net: nn.Module | None = None) -> NetworkOutput:
         """The outputs from the heads' maps: depth, camera points, weights, world points.
 
         Everything after the image part (:meth:`heads`); the int8 path
-        (:mod:`structpose_ros.model.quantize`) runs the image part quantised and this in
-        float32.
+        (:mod:`structpose_ros.model.quantize`) runs the image part quantised, this in
+        float32 and the weighting CNN as ``weight_net`` (see :meth:`weigh`).
         """
         depth = proximity_to_depth(prox, self.mean_depth)
         rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(depth.dtype))
         cam = depth * rays
-        weights = self.weigh(scene_centred, cam)
+        weights = self.weigh(scene_centred, cam, weight_net)
         scene = scene_centred + self.scene_mean.view(1, 3, 1, 1)
         return NetworkOutput(scene, prox, prox_half, depth, cam, weights)
 

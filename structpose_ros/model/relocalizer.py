@@ -199,7 +199,7 @@ class Relocalizer:
             image = image.contiguous(memory_format=torch.channels_last)
         K_t = torch.from_numpy(K_input).float()[None].to(self.device)
         if self._int8 is not None:
-            out = self.net.from_maps(*self._int8(image), K_t)
+            out = self._int8.outputs(image, K_t)
         else:
             with autocast(self.precision, self.device):
                 out = self.net.network(image, K_t)
