@@ -53,7 +53,7 @@ def test_quick_run_trains_each_lever_at_each_budget_against_one_reference(tmp_pa
     from structpose_ros.tools.cli import main
 
     lever = tmp_path / "lever.yaml"
-    lever.write_text("stage2_lr_weights: 0.002\n")
+    lever.write_text("{stage2_lr_weights: 0.002, batch_size: 4}\n")
     crops = tmp_path / "crops.yaml"
     crops.write_text("{stage1_crop_width: 80, stage1_crop_height: 64, stage1_crop_share: 0.5}\n")
     out = tmp_path / "bench"
@@ -62,6 +62,7 @@ def test_quick_run_trains_each_lever_at_each_budget_against_one_reference(tmp_pa
                  "--reference-min", "0.15"]) == 0
     text = capsys.readouterr().out
     assert "reference cpu 0.15 min" in text
+    assert "batch 4 (lever), 8 (crops), 8 (reference)" in text   # each run's own
     for name in ("lever", "crops"):
         assert f"[FAIL] {name}: not judged: the reference (reference cpu 0.15 min) must " \
             "train longer" in text

@@ -232,7 +232,7 @@ def test_calibration_frames_are_spread_and_the_search_frames_spread_over_the_res
 
 
 @needs_avx2
-def test_old_calibrations_keep_the_heads_outputs_and_the_weighting_cnn_float(tmp_path):
+def test_old_calibrations_and_a_float_weight_net_keep_the_weighting_cnn_float32(tmp_path):
     from conftest import make_checkpoint
 
     from structpose_ros.model.checkpoint import load_checkpoint
@@ -248,6 +248,8 @@ def test_old_calibrations_keep_the_heads_outputs_and_the_weighting_cnn_float(tmp
     frames = [(torch.rand(1, 3, 48, 64), K)]
     new = calibrate(net, frames)
     assert QuantisedMaps(net, new).weight_net is not None   # format 3: int8 weighting CNN
+    floated = calibrate(net, frames, FLOAT_MODULES + (WEIGHT_NET,))
+    assert floated["weight_observers"] is None and QuantisedMaps(net, floated).weight_net is None
     old = calibrate(net, frames)
     old["format"] = 1
     del old["float_modules"], old["weight_observers"]
@@ -258,7 +260,7 @@ def test_old_calibrations_keep_the_heads_outputs_and_the_weighting_cnn_float(tmp
     assert QuantisedMaps(net, kept).float_modules[-2:] == ("layer4", WEIGHT_NET)
     kept["format"] = 3
     del kept["weight_observers"]
-    with pytest.raises(QuantisationError, match="no ranges for weighting CNN"):
+    with pytest.raises(QuantisationError, match="no ranges for the weighting CNN"):
         QuantisedMaps(net, kept)
 
 

@@ -273,9 +273,15 @@ def run(opts: MappingOptions) -> int:
     rows = [r for runs in curves.values() for r in runs] + ([reference] if separate else [])
     claims = [f"[{'PASS' if ok else 'FAIL'}] {'' if name == 'cpu' else name + ': '}{sentence}"
               for name, ok, sentence in verdicts]
+    sizes = {("cpu" if lever is None else lever.stem): base.batch_size
+             for lever, base in zip(levers, bases)}
+    if separate:
+        sizes["reference"] = build_config("cpu").batch_size
+    batch = (f"batch {next(iter(sizes.values()))}" if len(set(sizes.values())) == 1
+             else "batch " + ", ".join(f"{v} ({k})" for k, v in sizes.items()))
     text = "\n".join([
-        host, scene_line, f"training: {profile}, device {device}; {len(data)} frames, batch "
-        f"{bases[0].batch_size}", "", _table(rows), "", *claims,
+        host, scene_line, f"training: {profile}, device {device}; {len(data)} frames, {batch}",
+        "", _table(rows), "", *claims,
         f"curve: {plot}", f"total {(time.perf_counter() - t_start) / 60:.1f} min"])
     (out / "table.txt").write_text(text + "\n")
     (out / "results.json").write_text(json.dumps(jsonable(

@@ -210,8 +210,8 @@ class QuantisedMaps:
             missing, unexpected = prepared.load_state_dict(observers, strict=False)
             missing = [k for k in missing if "activation_post_process" in k]
             if missing or unexpected:
-                raise QuantisationError(f"{source}: int8 calibration does not fit this network's "
-                                        f"{what} (missing {missing[:3]}, unexpected "
+                raise QuantisationError(f"{source}: int8 calibration of {what} does not fit this "
+                                        f"network (missing {missing[:3]}, unexpected "
                                         f"{unexpected[:3]})")
             prepared.eval()
             with warnings.catch_warnings():
@@ -221,11 +221,11 @@ class QuantisedMaps:
                 return convert_fx(prepared).to(memory_format=torch.channels_last)
 
         self.graph = converted(_prepare(net, keep_float), calibration.get("observers"),
-                               "image part")
+                               "the image part")
         self.weight_net: torch.fx.GraphModule | None = None
         if WEIGHT_NET not in keep_float:
             self.weight_net = converted(_prepare_weights(net),
-                                        calibration.get("weight_observers"), "weighting CNN")
+                                        calibration.get("weight_observers"), "the weighting CNN")
         self.net = net
         self.float_modules = keep_float
 
