@@ -32,7 +32,10 @@ def main(scene: str, out: str) -> None:
     world = distributed.world_from_env()
     device = torch.device("cpu")
     distributed.init(world, device)
-    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=0, stage2_epochs=1)
+    # float32: bfloat16 autocast (auto's choice on a CPU with bf16 units) rounds a batch of 2
+    # and two batches of 1 differently too.
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=0, stage2_epochs=1,
+                                    precision="float32")
     data = TrainingData(FrameSource(scene), cfg.input_size, progress=False, log=lambda m: None)
     trainer = Trainer(cfg, data, out, device, progress=False, log=lambda m: None, world=world)
     net = trainer.build_network()

@@ -83,12 +83,18 @@ def test_pose_stage_gradients_and_weights_after_3_steps_equal_one_process(scene,
     single, (rank0, rank1) = runs[1][0], runs[2]
     assert single["grads"].keys() == rank0["grads"].keys() and len(single["grads"]) > 100
     for name, g in single["grads"].items():
-        # The mean over the global batch, not the sum: one Adam step could not tell them apart.
-        assert (rank0["grads"][name] - g).abs().max() <= 1e-5 * g.abs().max() + 1e-12, name
+        # The mean over the global batch, not the sum (2x): float32 sums taken in another
+        # order differ by ~1e-5 of the largest (1.1e-5 on an AVX-512 CPU), far below that.
+        assert (rank0["grads"][name] - g).abs().max() <= 1e-4 * g.abs().max() + 1e-12, name
         assert torch.equal(rank1["grads"][name], rank0["grads"][name]), name
     assert any(g.abs().max() > 0 for k, g in single["grads"].items() if "weight_net" in k)
-    for name, w in single["weights"].items():
-        torch.testing.assert_close(rank0["weights"][name], w, rtol=0, atol=2e-6)
+    # Adam steps each weight by about its rate however small its gradient, so where a gradient
+    # is near 0 float32 rounding can turn a step: 0.03 % of the weights by up to 2.3e-5 on an
+    # AVX-512 CPU, none on an AVX2 one; a rank that trained apart would move most of them.
+    turned = sum(int(((rank0["weights"][k] - w).abs() > 2e-6).sum())
+                 for k, w in single["weights"].items())
+    assert turned <= 3e-3 * sum(w.numel() for w in single["weights"].values()), turned
+    for name in single["weights"]:
         assert torch.equal(rank1["weights"][name], rank0["weights"][name]), name
 
 

@@ -57,6 +57,23 @@ def test_camera_rays_use_cell_centres_and_principal_point():
     assert rays[0, 0, 0, 1] == pytest.approx(8 / 100)
 
 
+def test_camera_points_and_rays_stay_float32_under_bfloat16_autocast():
+    # The heads' maps may arrive in bfloat16; depth, rays and points never do (a 640 px
+    # wide image's pixel coordinates in bfloat16 step by 4 px).
+    torch.manual_seed(0)
+    net = StructPoseNet(ModelConfig(input_width=640, input_height=480)).eval()
+    K = torch.tensor([[[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]]])
+    scene = torch.randn(1, 3, 60, 80).bfloat16()
+    prox = torch.rand(1, 1, 60, 80).clamp(0.2, 0.9).bfloat16()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net.from_maps(scene, prox, torch.rand(1, 1, 30, 40).bfloat16(), K)
+        measured = net.with_measured_depth(out, torch.zeros(1, 1, 60, 80), K)
+    expected = proximity_to_depth(prox.float(), net.mean_depth) * camera_rays(60, 80, K)
+    assert out.cam_coords.dtype == out.depth.dtype == out.scene_coords.dtype == torch.float32
+    torch.testing.assert_close(out.cam_coords, expected, rtol=0, atol=0)
+    torch.testing.assert_close(measured.cam_coords, out.cam_coords, rtol=0, atol=0)
+
+
 def test_reflect_padding_changes_only_the_border_and_survives_a_checkpoint(tmp_path):
     from structpose_ros.core.camera import CameraModel
     from structpose_ros.model.checkpoint import load_checkpoint, save_checkpoint

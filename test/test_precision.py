@@ -96,13 +96,18 @@ def test_bench_latency_splits_a_trained_models_predict_and_judges_the_20_ms_clai
     assert "[PASS]" in res.stdout or "[FAIL]" in res.stdout
 
 
-def test_auto_takes_int8_only_on_avx2_with_a_checked_calibration():
+def test_auto_takes_a_checked_int8_on_avx2_unless_the_cpu_has_amx():
     assert resolve_precision("auto", CPU, {"avx2"}, int8_checked=True)[0] == "int8"
     precision, why = resolve_precision("auto", CPU, {"avx2"}, int8_checked=False)
     assert precision == "float32" and "int8 calibration" in why
     assert resolve_precision("auto", CPU, {"sse4_2"}, int8_checked=True)[0] == "float32"
-    assert resolve_precision("auto", CPU, {"avx2", "amx_bf16"}, int8_checked=True)[0] \
-        == "bfloat16"
+    # avx512_bf16 without AMX: int8 measured faster than bfloat16; bfloat16 without a check
+    zen4 = {"avx2", "avx512f", "avx512_vnni", "avx512_bf16"}
+    assert resolve_precision("auto", CPU, zen4, int8_checked=True)[0] == "int8"
+    assert resolve_precision("auto", CPU, zen4, int8_checked=False)[0] == "bfloat16"
+    assert resolve_precision("auto", CPU, zen4)[0] == "bfloat16"   # training: no int8
+    assert resolve_precision("auto", CPU, {"avx2", "amx_bf16", "avx512_bf16"},
+                             int8_checked=True)[0] == "bfloat16"
 
 
 def test_int8_is_refused_off_the_cpu_and_without_avx2():
@@ -284,9 +289,10 @@ def test_the_int8_weighting_cnn_gives_the_float32_weights_to_within_its_rounding
 
 
 @needs_avx2
-def test_int8_is_checked_against_float32_where_the_stored_check_passed(tmp_path):
+def test_int8_is_checked_against_float32_where_the_stored_check_passed(tmp_path, monkeypatch):
     from conftest import make_checkpoint
 
+    import structpose_ros.model.precision as precision
     from structpose_ros.evaluation.quantisation import float32_reference, quantise
     from structpose_ros.model.checkpoint import load_checkpoint
     from structpose_ros.model.quantize import CHECKPOINT_KEY, calibrate
@@ -296,7 +302,9 @@ def test_int8_is_checked_against_float32_where_the_stored_check_passed(tmp_path)
     frames = [(torch.rand(1, 3, 48, 64), K)]
     ckpt.extra[CHECKPOINT_KEY] = {**calibrate(ckpt.build_network(), frames),
                                   "check": {"passed": True}}
-    assert Relocalizer(ckpt, "cpu", log=lambda _m: None).precision == "int8"   # auto's choice
+    # auto's choice on a CPU with AVX2 and no bf16 units (an AMX host would take bfloat16)
+    monkeypatch.setattr(precision, "cpu_flags", lambda: {"avx2"})
+    assert Relocalizer(ckpt, "cpu", log=lambda _m: None).precision == "int8"
     reference = float32_reference(ckpt)
     assert reference.precision == "float32" and reference._int8 is None
     with pytest.raises(ValueError, match="float32 reference, got int8"):

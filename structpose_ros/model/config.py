@@ -109,9 +109,9 @@ PRECISIONS = {
     "float16": "float16 autocast of the network (CUDA only)",
     "int8": "int8 image part (post-training quantisation, x86 CPUs with AVX2; the checkpoint "
             "needs 'structpose quantize' once)",
-    "auto": "bfloat16 where the CPU has bf16 units or the GPU supports it, float16 on other "
-            "GPUs, int8 on an AVX2 CPU whose checkpoint's int8 calibration passed its "
-            "agreement check, else float32",
+    "auto": "bfloat16 where the CPU has amx_bf16 or the GPU supports it, float16 on other "
+            "GPUs, int8 on another AVX2 CPU whose checkpoint's int8 calibration passed its "
+            "agreement check, else bfloat16 where the CPU has avx512_bf16, else float32",
 }
 
 

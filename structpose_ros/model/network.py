@@ -102,6 +102,16 @@ class NetworkOutput:
                              self.cam_coords.float(), self.weights.float())
 
 
+def geometry_dtype(t: torch.Tensor) -> torch.dtype:
+    """float32, or float64 where ``t`` is: what depth, rays and points are computed in.
+
+    Never a reduced precision: under bfloat16 / float16 autocast the heads' maps arrive
+    rounded, but pixel coordinates in bfloat16 would round to steps of 1 px (160 px wide) to
+    4 px (640 px wide), and every ray with them.
+    """
+    return torch.promote_types(t.dtype, torch.float32)
+
+
 def camera_rays(height: int, width: int, K_input: torch.Tensor) -> torch.Tensor:
     """Rays K^-1 [u, v, 1] (B, 3, h, w) at the centres of a 1/8 grid of h x w cells.
 
@@ -250,11 +260,12 @@ class StructPoseNet(nn.Module):
         (:mod:`structpose_ros.model.quantize`) runs the image part quantised, this in
         float32 and the weighting CNN as ``weight_net`` (see :meth:`weigh`).
         """
-        depth = proximity_to_depth(prox, self.mean_depth)
-        rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(depth.dtype))
-        cam = depth * rays
+        dt = geometry_dtype(prox)
+        with torch.autocast(prox.device.type, enabled=False):
+            depth = proximity_to_depth(prox.to(dt), self.mean_depth)
+            cam = depth * camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(dt))
         weights = self.weigh(scene_centred, cam, weight_net)
-        scene = scene_centred + self.scene_mean.view(1, 3, 1, 1)
+        scene = scene_centred.to(dt) + self.scene_mean.view(1, 3, 1, 1)
         return NetworkOutput(scene, prox, prox_half, depth, cam, weights)
 
     def with_measured_depth(self, out: NetworkOutput, depth_m: torch.Tensor,
@@ -267,8 +278,9 @@ class StructPoseNet(nn.Module):
         the measured points instead changed the median position error by under 1 % (README,
         "RGB-D input") and costs a second pass of the weighting CNN.
         """
-        depth = torch.where(depth_m > 0, depth_m.to(out.depth.dtype), out.depth)
-        rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(depth.dtype))
+        dt = geometry_dtype(out.depth)
+        depth = torch.where(depth_m > 0, depth_m.to(dt), out.depth.to(dt))
+        rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(dt))
         return replace(out, depth=depth, cam_coords=depth * rays)
 
     def forward(self, image: torch.Tensor, K_input: torch.Tensor,

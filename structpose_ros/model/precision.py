@@ -2,12 +2,12 @@
 
 The solvers always run in float64 (:mod:`structpose_ros.model.solver`); only the network's
 convolutions change (int8: :mod:`structpose_ros.model.quantize`). ``auto`` follows one rule:
-bfloat16 on a CPU whose flags (Linux ``/proc/cpuinfo``) include ``amx_bf16`` or
-``avx512_bf16`` and on a CUDA device that supports it, float16 on other CUDA devices; on
-other CPUs int8 where the CPU has AVX2 and the checkpoint's int8 calibration passed its
-agreement check with float32 (``structpose quantize``: :data:`INT8_TOLERANCE` on validation
-frames), else float32 (a CPU without bf16 units emulates bfloat16, slower than float32).
-``structpose bench latency`` measures each.
+bfloat16 on a CUDA device that supports it, float16 on other CUDA devices; on a CPU whose
+flags (Linux ``/proc/cpuinfo``) include ``amx_bf16``, bfloat16; on other CPUs int8 where the
+CPU has AVX2 and the checkpoint's int8 calibration passed its agreement check with float32
+(``structpose quantize``: :data:`INT8_TOLERANCE` on validation frames), else bfloat16 where
+the CPU has ``avx512_bf16``, else float32 (a CPU without bf16 units emulates bfloat16,
+slower than float32). Training never takes int8. ``structpose bench latency`` measures each.
 """
 
 from __future__ import annotations
@@ -22,6 +22,9 @@ from structpose_ros.model.config import PRECISIONS
 
 #: CPU flags that mean bf16 arithmetic in hardware.
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+#: The bf16 units that make bfloat16 faster than a checked int8 (AMX tiles; with
+#: avx512_bf16 alone int8 was 2.5x faster than bfloat16 at 160x120, README "Precision").
+AMX_BF16_FLAG = "amx_bf16"
 #: CPU flags worth printing beside a latency table.
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16",
              "amx_int8", "amx_tile")
@@ -89,11 +92,13 @@ def resolve_precision(name: str, device: torch.device, flags: set[str] | None = 
             return "bfloat16", "auto: the GPU supports bfloat16"
         return "float16", "auto: a GPU without bfloat16"
     found = [f for f in BF16_FLAGS if f in flags]
-    if found:
+    if AMX_BF16_FLAG in flags:
         return "bfloat16", f"auto: the CPU has {', '.join(found)}"
     if int8_checked and INT8_FLAG in flags:
-        return "int8", (f"auto: the CPU has {INT8_FLAG} but none of {', '.join(BF16_FLAGS)}, "
-                        "and the checkpoint's int8 calibration passed its agreement check")
+        return "int8", (f"auto: the CPU has {INT8_FLAG} and no {AMX_BF16_FLAG}, and the "
+                        "checkpoint's int8 calibration passed its agreement check")
+    if found:
+        return "bfloat16", f"auto: the CPU has {', '.join(found)}"
     return "float32", (f"auto: the CPU has none of {', '.join(BF16_FLAGS)}"
                        + ("; the checkpoint has no int8 calibration that passed its check"
                           if int8_checked is False and INT8_FLAG in flags else ""))
@@ -107,5 +112,5 @@ def autocast(precision: str, device: torch.device) -> Any:
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
-__all__ = ["BF16_FLAGS", "INT8_FLAG", "INT8_TOLERANCE", "ISA_FLAGS", "PRECISIONS",
+__all__ = ["AMX_BF16_FLAG", "BF16_FLAGS", "INT8_FLAG", "INT8_TOLERANCE", "ISA_FLAGS", "PRECISIONS",
            "PrecisionError", "autocast", "cpu_flags", "cpu_model_name", "resolve_precision"]

@@ -6,7 +6,7 @@ up to ``--check-frames`` near-path validation frames (the training sequences' he
 blocks: never test frames) and prints their agreement and both predict times. ``--write``
 stores the calibration and the check in the checkpoint's ``extra["int8_calibration"]``
 (rewritten atomically), which ``precision: int8`` needs and ``precision: auto`` takes on an
-AVX2 CPU without bf16 units only when the check passed
+AVX2 CPU without AMX only when the check passed
 (:data:`structpose_ros.model.precision.INT8_TOLERANCE`).
 
 Which modules stay float32 (``--float-modules``): ``auto`` (default) starts from the heads'
