@@ -278,9 +278,9 @@ class StructPoseNet(nn.Module):
         the measured points instead changed the median position error by under 1 % (README,
         "RGB-D input") and costs a second pass of the weighting CNN.
         """
-        dt = geometry_dtype(out.depth)
-        depth = torch.where(depth_m > 0, depth_m.to(dt), out.depth.to(dt))
-        rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(dt))
+        # from_maps gives depth in geometry_dtype, never a reduced precision
+        depth = torch.where(depth_m > 0, depth_m.to(out.depth.dtype), out.depth)
+        rays = camera_rays(depth.shape[-2], depth.shape[-1], K_input.to(depth.dtype))
         return replace(out, depth=depth, cam_coords=depth * rays)
 
     def forward(self, image: torch.Tensor, K_input: torch.Tensor,
