@@ -538,9 +538,13 @@ class Trainer:
         model = self.stage_model(net)
         steps_per_epoch = max(1, n // bs)
         name = "geometry" if stage == 1 else "pose"
-        bar = tqdm(total=epochs * steps_per_epoch, initial=start * steps_per_epoch,
-                   desc=f"stage {stage} ({name})", unit="step", disable=not self.progress,
-                   dynamic_ncols=True)
+        # A time budget ends the stage before its (cap of) epochs: the bar counts its seconds.
+        bar = tqdm(total=budget or epochs * steps_per_epoch,
+                   initial=elapsed[stage] if budget else start * steps_per_epoch,
+                   desc=f"stage {stage} ({name})", unit="s" if budget else "step",
+                   disable=not self.progress, dynamic_ncols=True,
+                   bar_format=("{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}"
+                               "{postfix}]") if budget else None)
         epoch = start
         stop = epochs == 0
         total_steps = 0
@@ -585,7 +589,7 @@ class Trainer:
                 steps_log.write({"stage": stage, "epoch": epoch + 1,
                                  "step": epoch * steps_per_epoch + k + 1, "lr": lr,
                                  "seconds": dt, "data_wait_s": data_wait, **row})
-                bar.update()
+                bar.update(dt if budget else 1)
                 bar.set_postfix(epoch=epoch + 1, loss=f"{row['loss']:.4f}")
                 if over:
                     stop = True
