@@ -37,6 +37,14 @@ def test_claim_names_the_smallest_budget_within_five_percent_of_the_reference():
     assert not ok and text.startswith("not judged")
 
 
+def test_a_reference_of_profile_epochs_is_judged_whatever_its_minutes():
+    runs = [_run(10, 0.12, 0.21), _run(20, 0.104, 0.205)]
+    profile = _run(18.5, 0.10, 0.20)    # the profile's epochs took 18.5 min on this host
+    assert not claim(runs, profile)[0]                     # as a budget: too short to judge
+    ok, text = claim(runs, profile, by_epochs=True)
+    assert ok and text.startswith("20 min reaches the reference (18.5 min)")
+
+
 def test_step_statistics_count_steps_frames_and_the_data_wait(tmp_path):
     path = tmp_path / "steps.csv"
     with open(path, "w", newline="") as f:
@@ -81,6 +89,33 @@ def test_quick_run_trains_each_lever_at_each_budget_against_one_reference(tmp_pa
         results["runs"][0]["near"]
     rows = list(csv.DictReader(open(out / "lever-0.1-min" / "steps.csv")))
     assert all(float(r["data_wait_s"]) >= 0 for r in rows)
+
+
+@pytest.mark.e2e
+def test_quick_run_against_the_profile_trained_for_its_own_epochs(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    out = tmp_path / "bench"
+    assert main(["bench", "mapping", "--quick", "--no-progress", "--out", str(out),
+                 "--reference-profile"]) == 0
+    text = capsys.readouterr().out
+    assert "the reference (reference cpu 1+1 epochs" in text   # PASS or FAIL: a smoke run
+    results = json.loads((out / "results.json").read_text())
+    assert [r["label"] for r in results["runs"]] == ["0.1 min", "0.2 min",
+                                                     "reference cpu 1+1 epochs"]
+    reference = results["runs"][-1]
+    assert reference["epochs"] == {"1": 1, "2": 1}
+    assert reference["budget_min"] == pytest.approx(reference["train_s"] / 60)
+
+
+def test_one_reference_at_a_time(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    assert main(["bench", "mapping", "--reference-min", "40", "--reference-profile",
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "--reference-min and --reference-profile both name the reference" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_levers_need_distinct_names_other_than_cpu(tmp_path, capsys):

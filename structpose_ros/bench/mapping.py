@@ -17,7 +17,9 @@ The claim (PASS/FAIL): the smallest budget of at most :data:`CLAIM_MIN` minutes 
 near-path and far median position errors are each within 5 % of the reference run's. The
 reference is the largest budget of the list, or with levers the unmodified cpu profile at
 ``--reference-min`` (default the largest budget), trained once in the same command: the
-baseline every lever is measured against (a claim line per lever).
+baseline every lever is measured against (a claim line per lever). ``--reference-profile``
+makes the reference the unmodified cpu profile trained for its own epoch counts instead (the
+run "today's 40 + 10 min" of issue 21 names, whatever it takes on this host).
 
 Full run (budgets 5, 10, 20, 50): about 90 minutes on 2 CPU cores; ``--quick``: a tiny
 scene and budgets of a few seconds, a smoke run of the harness whose numbers mean nothing.
@@ -50,6 +52,8 @@ _SETS = (("near-path", "near"), ("far", "far"))
 #: The claim's largest budget (minutes) and tolerance against the reference's medians.
 CLAIM_MIN = 20.0
 CLAIM_TOLERANCE = 0.05
+#: ``--quick --reference-profile``: the profile's epochs cut to these (geometry, pose).
+QUICK_PROFILE_EPOCHS = (1, 1)
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,8 @@ class MappingOptions:
     budgets_min: tuple[float, ...] = (5.0, 10.0, 20.0, 50.0)
     #: With ``train_configs``: the unmodified cpu profile's budget (None: the largest one).
     reference_min: float | None = None
+    #: The reference trains the cpu profile's own epochs (not minutes); its time is measured.
+    reference_profile: bool = False
     out: Path = Path("runs/bench-mapping")
     far_split: str = "test"     # of a SCENE folder; the synthetic room uses its validation
     #: Levers: TrainConfig YAML files applied over the cpu profile, each trained at every
@@ -112,11 +118,16 @@ def step_statistics(steps_csv: Path, batch_size: int) -> dict[str, float]:
             "data_wait_share": wait / seconds if seconds else 0.0}
 
 
-def claim(runs: list[BudgetRun], reference: BudgetRun) -> tuple[bool, str]:
-    """The 20-minute claim: (PASS?, the sentence that says which budget and how close)."""
+def claim(runs: list[BudgetRun], reference: BudgetRun,
+          by_epochs: bool = False) -> tuple[bool, str]:
+    """The 20-minute claim: (PASS?, the sentence that says which budget and how close).
+
+    ``by_epochs``: the reference trained the profile's epochs, not a budget of minutes, so it
+    is judged whatever its time (a budget reference must train longer than the claim's).
+    """
     ref_near = reference.near["median_position_m"]
     ref_far = reference.far["median_position_m"]
-    if reference.budget_min <= CLAIM_MIN:
+    if not by_epochs and reference.budget_min <= CLAIM_MIN:
         return False, (f"not judged: the reference ({reference.label}) must train longer than "
                        f"{CLAIM_MIN:.0f} min")
     for run in runs:
@@ -172,8 +183,12 @@ def _data_for(config: TrainConfig, scene: Path, prepared: dict[Any, TrainingData
 
 
 def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, scene: Path,
-                        far: tuple[str, str], budget_min: float, opts: MappingOptions,
+                        far: tuple[str, str], budget_min: float | None, opts: MappingOptions,
                         device: Any) -> BudgetRun:
+    """Train ``config`` and evaluate it on the near-path and far sets.
+
+    ``budget_min`` None: ``config`` trains for its epochs, and its minutes are the measured ones.
+    """
     from structpose_ros.evaluation.estimators import StructposeEstimator
     from structpose_ros.evaluation.evaluate import evaluate, jsonable
     from structpose_ros.training.sources import FrameSource, SourceConfig
@@ -193,7 +208,8 @@ def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, sce
         sets[name] = evaluate(estimator, FrameSource(scene, SourceConfig(split=split,
                                                                          holdout=holdout)),
                               progress=opts.progress).summary
-    run = BudgetRun(label, budget_min, train_s, dict(result.epochs), int(stats["steps"]),
+    run = BudgetRun(label, train_s / 60 if budget_min is None else budget_min, train_s,
+                    dict(result.epochs), int(stats["steps"]),
                     stats["steps_per_s"], stats["frames_per_s"], stats["data_wait_share"],
                     sets["near"], sets["far"])
     print(_table([run]).splitlines()[-1], flush=True)   # each row as it comes
@@ -245,15 +261,24 @@ def run(opts: MappingOptions) -> int:
             _train_and_evaluate(f"{prefix}{b:g} min", budget_config(base, 60.0 * b),
                                 _data_for(base, scene, prepared, opts.progress), scene, far, b,
                                 opts, device) for b in budgets]
-    reference = curves["cpu"][-1] if "cpu" in curves else None
-    if reference is None:
+    reference = curves["cpu"][-1] if "cpu" in curves and not opts.reference_profile else None
+    if opts.reference_profile:
+        ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
+        if opts.quick:
+            ref = ref.replace(stage1_epochs=QUICK_PROFILE_EPOCHS[0],
+                              stage2_epochs=QUICK_PROFILE_EPOCHS[1])
+        reference = _train_and_evaluate(
+            f"reference cpu {ref.stage1_epochs}+{ref.stage2_epochs} epochs", ref,
+            _data_for(ref, scene, prepared, opts.progress), scene, far, None, opts, device)
+    elif reference is None:
         ref_min = opts.reference_min or budgets[-1]
         ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
         reference = _train_and_evaluate(
             f"reference cpu {ref_min:g} min", budget_config(ref, 60.0 * ref_min),
             _data_for(ref, scene, prepared, opts.progress), scene, far, ref_min, opts, device)
-    verdicts = [(name, *claim(runs, reference)) for name, runs in curves.items()]
-    separate = "cpu" not in curves
+    verdicts = [(name, *claim(runs, reference, opts.reference_profile))
+                for name, runs in curves.items()]
+    separate = "cpu" not in curves or opts.reference_profile
     profile = "cpu profile" + "".join(f" + {lever.name}" for lever in opts.train_configs)
 
     def series(name: str, part: str) -> str:

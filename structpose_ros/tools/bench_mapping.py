@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference-min", type=float, default=None, metavar="MINUTES",
                         help="the reference run's budget with --train-config (default: the "
                              "largest budget)")
+    parser.add_argument("--reference-profile", action="store_true",
+                        help="the reference trains the unmodified cpu profile for its own "
+                             "epochs (30 + 10), whatever they take here, instead of minutes")
     parser.add_argument("--far-split", default="test", choices=("test", "validation"),
                         help="SCENE's split of far views (default %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-mapping"),
@@ -58,11 +61,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"structpose bench mapping: --reference-min must be positive, got "
               f"{args.reference_min}", file=sys.stderr)
         return 2
+    if args.reference_min is not None and args.reference_profile:
+        print("structpose bench mapping: --reference-min and --reference-profile both name "
+              "the reference; give one", file=sys.stderr)
+        return 2
     names = [p.stem for p in args.train_config]
     if len(set(names)) < len(names) or "cpu" in names:
         print(f"structpose bench mapping: --train-config files need distinct names other than "
               f"'cpu' (their stems label the runs), got {names}", file=sys.stderr)
         return 2
     return mapping.run(mapping.MappingOptions(
-        args.scene, budgets, args.reference_min, args.out, args.far_split, tuple(args.train_config),
-        args.seed, args.device, args.quick, not args.no_progress))
+        args.scene, budgets, args.reference_min, args.reference_profile, args.out,
+        args.far_split, tuple(args.train_config), args.seed, args.device, args.quick,
+        not args.no_progress))
