@@ -293,7 +293,8 @@ def run(opts: MappingOptions) -> int:
         reference={part: (getattr(reference, key)["median_position_m"],
                           getattr(reference, key)["median_rotation_deg"])
                    for part, key in _SETS} if separate else None,
-        title=f"bench mapping ({profile}; reference: {reference.label})" if separate
+        reference_min=reference.train_s / 60 if separate else None,
+        title=f"bench mapping ({profile}; {reference.label})" if separate
         else f"bench mapping ({profile})")
     rows = [r for runs in curves.values() for r in runs] + ([reference] if separate else [])
     claims = [f"[{'PASS' if ok else 'FAIL'}] {'' if name == 'cpu' else name + ': '}{sentence}"

@@ -135,13 +135,14 @@ def example_grid(examples: list[ExampleFrame], path: str | Path,
 
 def learning_curve_plot(curves: dict[str, tuple[list[float], list[tuple[float, float]]]],
                         path: str | Path, reference: dict[str, tuple[float, float]] | None = None,
-                        title: str = "") -> Path:
+                        title: str = "", reference_min: float | None = None) -> Path:
     """Median errors against training minutes.
 
     ``curves``: curve name -> (training minutes per run, (median position m, median rotation
     deg) per run); a name ending in ``far`` is drawn dashed, names ``LEVER: SET`` share a
     colour per lever. ``reference``: set name (e.g.
-    ``near-path``, ``far``) -> the reference run's medians, drawn as grey lines.
+    ``near-path``, ``far``) -> the reference run's medians, drawn as grey lines, and as grey
+    stars at ``reference_min`` (its training minutes) where given.
     """
     path = Path(path)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
@@ -156,11 +157,14 @@ def learning_curve_plot(curves: dict[str, tuple[list[float], list[tuple[float, f
         for ax, i in ((axes[0], 0), (axes[1], 1)):
             ax.axhline(ref[i], color="0.4", linestyle=(":", "-.")[j % 2],
                        label=f"reference, {name}")
+            if reference_min is not None:
+                ax.plot([reference_min], [ref[i]], "*", color="0.4", markersize=10)
     axes[0].set_ylabel("median position error (m)")
     axes[1].set_ylabel("median rotation error (degrees)")
     for ax in axes:
         ax.set_xlabel("training minutes")
-        ax.set_xlim(0, 1.08 * max((m for minutes, _ in curves.values() for m in minutes),
+        ax.set_xlim(0, 1.08 * max([m for minutes, _ in curves.values() for m in minutes]
+                                  + ([reference_min] if reference_min is not None else []),
                                   default=1.0))
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
