@@ -18,8 +18,8 @@ near-path and far median position errors are each within 5 % of the reference ru
 reference is the largest budget of the list, or with levers the unmodified cpu profile at
 ``--reference-min`` (default the largest budget), trained once in the same command: the
 baseline every lever is measured against (a claim line per lever). ``--reference-profile``
-makes the reference the unmodified cpu profile trained for its own epoch counts instead (the
-run "today's 40 + 10 min" of issue 21 names, whatever it takes on this host).
+makes the reference the unmodified cpu profile trained for its own epoch counts instead: the
+accuracy the profile gives as shipped, whatever its training takes on this host.
 
 Full run (budgets 5, 10, 20, 50): about 90 minutes on 2 CPU cores; ``--quick``: a tiny
 scene and budgets of a few seconds, a smoke run of the harness whose numbers mean nothing.
