@@ -261,24 +261,26 @@ def run(opts: MappingOptions) -> int:
             _train_and_evaluate(f"{prefix}{b:g} min", budget_config(base, 60.0 * b),
                                 _data_for(base, scene, prepared, opts.progress), scene, far, b,
                                 opts, device) for b in budgets]
-    reference = curves["cpu"][-1] if "cpu" in curves and not opts.reference_profile else None
+    # The reference: the profile's own epochs, else the unmodified curve's largest budget,
+    # else (levers only) the unmodified profile at --reference-min, trained once here.
+    ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
+    separate = opts.reference_profile or "cpu" not in curves
     if opts.reference_profile:
-        ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
         if opts.quick:
             ref = ref.replace(stage1_epochs=QUICK_PROFILE_EPOCHS[0],
                               stage2_epochs=QUICK_PROFILE_EPOCHS[1])
         reference = _train_and_evaluate(
             f"reference cpu {ref.stage1_epochs}+{ref.stage2_epochs} epochs", ref,
             _data_for(ref, scene, prepared, opts.progress), scene, far, None, opts, device)
-    elif reference is None:
+    elif not separate:
+        reference = curves["cpu"][-1]
+    else:
         ref_min = opts.reference_min or budgets[-1]
-        ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
         reference = _train_and_evaluate(
             f"reference cpu {ref_min:g} min", budget_config(ref, 60.0 * ref_min),
             _data_for(ref, scene, prepared, opts.progress), scene, far, ref_min, opts, device)
     verdicts = [(name, *claim(runs, reference, opts.reference_profile))
                 for name, runs in curves.items()]
-    separate = "cpu" not in curves or opts.reference_profile
     profile = "cpu profile" + "".join(f" + {lever.name}" for lever in opts.train_configs)
 
     def series(name: str, part: str) -> str:
@@ -302,7 +304,7 @@ def run(opts: MappingOptions) -> int:
     sizes = {("cpu" if lever is None else lever.stem): base.batch_size
              for lever, base in zip(levers, bases)}
     if separate:
-        sizes["reference"] = build_config("cpu").batch_size
+        sizes["reference"] = ref.batch_size
     batch = (f"batch {next(iter(sizes.values()))}" if len(set(sizes.values())) == 1
              else "batch " + ", ".join(f"{v} ({k})" for k, v in sizes.items()))
     text = "\n".join([

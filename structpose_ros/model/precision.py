@@ -20,11 +20,11 @@ import torch
 
 from structpose_ros.model.config import PRECISIONS
 
-#: CPU flags that mean bf16 arithmetic in hardware.
-BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 #: The bf16 units that make bfloat16 faster than a checked int8 (AMX tiles; with
 #: avx512_bf16 alone int8 was 2.5x faster than bfloat16 at 160x120, README "Precision").
 AMX_BF16_FLAG = "amx_bf16"
+#: CPU flags that mean bf16 arithmetic in hardware.
+BF16_FLAGS = (AMX_BF16_FLAG, "avx512_bf16")
 #: CPU flags worth printing beside a latency table.
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16",
              "amx_int8", "amx_tile")
