@@ -156,6 +156,37 @@ def test_log_input_is_the_same_under_gains_and_a_tone_curve_and_ignores_black_bo
         ModelConfig(input_normalisation="greyworld")
 
 
+def test_local_log_input_is_blind_to_gains_a_tone_curve_and_light_that_changes_over_the_view():
+    from structpose_ros.model.network import LOCAL_WINDOW_FRACTION
+
+    torch.manual_seed(0)
+    net = StructPoseNet(ModelConfig(160, 120, input_normalisation="log_local")).eval()
+    image = torch.rand(1, 3, 120, 160) * 0.3 + 0.3
+    gains = torch.tensor([1.2, 0.9, 0.75]).view(1, 3, 1, 1)
+    assert torch.allclose(net.normalise(gains * image ** 1.6), net.normalise(image), atol=1e-4)
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, 120), torch.linspace(-1, 1, 160),
+                            indexing="ij")
+    lamp = torch.exp(0.3 * xs - 0.2 * ys).view(1, 1, 120, 160)   # brighter to the right, up
+    lit, x = net.normalise(lamp * image), net.normalise(image)
+    half = int(LOCAL_WINDOW_FRACTION * 120) // 2 + 1
+    inner = (..., slice(half, -half), slice(half, -half))
+    scale = (lit[inner] / x[inner]).median()    # the deviation, over the whole image, moves
+    assert abs(float(scale) - 1.0) < 0.05
+    assert torch.allclose(lit[inner], scale * x[inner], atol=1e-4)
+    centred = StructPoseNet(ModelConfig(160, 120, input_normalisation="log_centred")).eval()
+    assert not torch.allclose(centred.normalise(lamp * image)[inner],
+                              centred.normalise(image)[inner], atol=0.1)
+    bordered = image.clone()
+    bordered[..., :24] = 0.0                      # a shift's black border: left out
+    assert torch.allclose(net.normalise(bordered)[..., 24:], net.normalise(image[..., 24:]),
+                          atol=1e-5)
+    colour = image.clone()
+    colour[:, 0, :, 80:] *= 0.5                   # a red object: the colour stays in the input
+    def redness(y: torch.Tensor) -> float:
+        return float((y[:, 0] - y[:, 1])[:, 40:80, 90:110].mean())
+    assert redness(net.normalise(colour)) < redness(x) - 0.5
+
+
 @pytest.mark.parametrize("trunk", ["resnet34", "resnet18"])
 def test_the_trunk_is_torchvision_resnet_parameter_for_parameter_and_seed_for_seed(trunk):
     torchvision = pytest.importorskip("torchvision")

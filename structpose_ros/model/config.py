@@ -8,7 +8,7 @@ from typing import Any
 
 PADDING_MODES = ("zeros", "reflect")
 #: How the network normalises its input image (:meth:`StructPoseNet.normalise`).
-INPUT_NORMALISATIONS = ("imagenet", "log_channel", "log_centred")
+INPUT_NORMALISATIONS = ("imagenet", "log_channel", "log_centred", "log_local")
 #: Basic blocks per stage (layer1-4) of each trunk the network can be built on
 #: (structpose_ros.model.resnet). ResNet-34 is the paper's; ResNet-18 has the same stages and
 #: channels with fewer blocks (half the trunk's arithmetic).
@@ -48,7 +48,10 @@ class ModelConfig:
     #: and scaled per channel: the input no longer changes with a gain or a tone curve
     #: I' = a_c I^g per channel, i.e. exposure, white balance and gamma, up to clipping) or
     #: ``log_centred`` (centred per channel, one scale for the three: as blind to a_c I^g,
-    #: and the channels keep their relative contrasts).
+    #: and the channels keep their relative contrasts) or ``log_local`` (``log_centred``
+    #: less the local mean of the grey log intensity: also blind to light that changes
+    #: smoothly over the view, a_c G(x, y) I^g with G a grey gain field whose log is linear
+    #: over a window a quarter of the image's smaller side, away from the image's border).
     input_normalisation: str = "imagenet"
     #: The trunk: ``resnet34`` (the paper's) or ``resnet18`` (the same stages and channels
     #: with 2 blocks each: about half the trunk's arithmetic; README, "A smaller

@@ -32,6 +32,9 @@ PROXIMITY_MIN = 1e-4
 #: noise stays bounded), and a channel's log deviation counts as at least this.
 LOG_FLOOR = 1.0 / 64.0
 LOG_MIN_STD = 0.05
+#: ``log_local``'s window: its side as a fraction of the image's smaller side (31 pixels at
+#: 160x120, 121 at 640x480).
+LOCAL_WINDOW_FRACTION = 0.25
 
 
 def proximity_to_depth(p: torch.Tensor, mean_depth: float | torch.Tensor) -> torch.Tensor:
@@ -130,6 +133,28 @@ def camera_rays(height: int, width: int, K_input: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, torch.ones_like(x)], dim=1)
 
 
+
+def _window_mean(value: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) mean of ``value`` over the seen pixels of each pixel's square window.
+
+    The window's side is :data:`LOCAL_WINDOW_FRACTION` of the image's smaller side (odd);
+    it is cut by the image's border. Box sums are separable and, from cumulative sums, cost
+    the same for any window.
+    """
+    side = 2 * round(LOCAL_WINDOW_FRACTION * min(value.shape[-2:]) / 2) + 1
+
+    def box(x: torch.Tensor) -> torch.Tensor:
+        for dim in (-2, -1):
+            pads = [0, 0, 0, 0]
+            pads[2 if dim == -2 else 0] = side // 2 + 1     # one more before: c[i + side] - c[i]
+            pads[3 if dim == -2 else 1] = side // 2
+            c = nn.functional.pad(x, pads).cumsum(dim)
+            n = x.shape[dim]
+            x = c.narrow(dim, side, n) - c.narrow(dim, 0, n)
+        return x
+
+    return box(value * seen) / box(seen).clamp_min(1e-6)
+
 class StructPoseNet(nn.Module):
     """ResNet trunk with scene-coordinate head, LinkNet depth decoder and weighting CNN.
 
@@ -197,7 +222,11 @@ class StructPoseNet(nn.Module):
         shift or a novel view fills in): the same input for a_c * I^g, any a_c > 0, g > 0.
         ``log_centred``: the same centring, and one deviation for the three channels (the
         root mean of theirs): as blind to a_c * I^g, and a channel with less contrast than
-        the others keeps it.
+        the others keeps it. ``log_local``: ``log_centred``'s centring, less the mean over a
+        square window (:data:`LOCAL_WINDOW_FRACTION`, over the pixels seen) of the three
+        channels' mean, then one deviation: as blind to a_c * G(x, y) * I^g for a grey gain
+        field G whose log is linear over the window (a box mean keeps a linear function),
+        exactly where the window lies inside the image, and the colours are kept.
         """
         if self.config.input_normalisation == "imagenet":
             return (image - self.pixel_mean) / self.pixel_std
@@ -207,9 +236,13 @@ class StructPoseNet(nn.Module):
         count = seen.sum(dim=(2, 3), keepdim=True).clamp_min(1.0)
         mean = (log * seen).sum(dim=(2, 3), keepdim=True) / count
         var = ((log - mean).square() * seen).sum(dim=(2, 3), keepdim=True) / count
-        if self.config.input_normalisation == "log_centred":
+        centred = log - mean
+        if self.config.input_normalisation == "log_local":
+            centred = centred - seen * _window_mean(centred.mean(dim=1, keepdim=True), seen)
+            var = (centred.square() * seen).sum(dim=(2, 3), keepdim=True) / count
+        if self.config.input_normalisation != "log_channel":
             var = var.mean(dim=1, keepdim=True)   # one scale for the three channels
-        return (log - mean) / var.sqrt().clamp_min(LOG_MIN_STD)
+        return centred / var.sqrt().clamp_min(LOG_MIN_STD)
 
     def encode(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """ResNet-34 features at 1/8, 1/16, 1/32 of an RGB image batch in [0, 1]."""

@@ -51,7 +51,8 @@ class TrainConfig:
     #: in pixels (``input_width``, ``input_height``: multiples of 8; images and K are resized
     #: to it), ``padding_mode`` of every padded convolution (``zeros`` or ``reflect``),
     #: ``input_normalisation`` (``imagenet``, or ``log_channel`` / ``log_centred``: blind to
-    #: exposure, white balance and tone curve; README "Sites", Light), the ``trunk``
+    #: exposure, white balance and tone curve; ``log_local`` also to smooth shading; README
+    #: "Sites", Light), the ``trunk``
     #: (``resnet34``, the paper's, or ``resnet18``), the scene-coordinate head's
     #: ``scene_kernel`` (docs/method.md, step 3) and channel counts.
     model: ModelConfig = ModelConfig()
