@@ -182,6 +182,7 @@ def test_local_log_input_is_blind_to_gains_a_tone_curve_and_light_that_changes_o
                           atol=1e-5)
     colour = image.clone()
     colour[:, 0, :, 80:] *= 0.5                   # a red object: the colour stays in the input
+
     def redness(y: torch.Tensor) -> float:
         return float((y[:, 0] - y[:, 1])[:, 40:80, 90:110].mean())
     assert redness(net.normalise(colour)) < redness(x) - 0.5

@@ -133,7 +133,6 @@ def camera_rays(height: int, width: int, K_input: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, torch.ones_like(x)], dim=1)
 
 
-
 def _window_mean(value: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
     """(B, 1, H, W) mean of ``value`` over the seen pixels of each pixel's square window.
 
@@ -154,6 +153,7 @@ def _window_mean(value: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
         return x
 
     return box(value * seen) / box(seen).clamp_min(1e-6)
+
 
 class StructPoseNet(nn.Module):
     """ResNet trunk with scene-coordinate head, LinkNet depth decoder and weighting CNN.
