@@ -234,12 +234,10 @@ class StructPoseNet(nn.Module):
         log = image.clamp_min(LOG_FLOOR).log()
         seen = (image.amax(dim=1, keepdim=True) > 0).float()
         count = seen.sum(dim=(2, 3), keepdim=True).clamp_min(1.0)
-        mean = (log * seen).sum(dim=(2, 3), keepdim=True) / count
-        var = ((log - mean).square() * seen).sum(dim=(2, 3), keepdim=True) / count
-        centred = log - mean
+        centred = log - (log * seen).sum(dim=(2, 3), keepdim=True) / count
         if self.config.input_normalisation == "log_local":
             centred = centred - seen * _window_mean(centred.mean(dim=1, keepdim=True), seen)
-            var = (centred.square() * seen).sum(dim=(2, 3), keepdim=True) / count
+        var = (centred.square() * seen).sum(dim=(2, 3), keepdim=True) / count
         if self.config.input_normalisation != "log_channel":
             var = var.mean(dim=1, keepdim=True)   # one scale for the three channels
         return centred / var.sqrt().clamp_min(LOG_MIN_STD)
