@@ -4,6 +4,7 @@ import csv
 import json
 
 import pytest
+import yaml
 
 from structpose_ros.bench.mapping import BudgetRun, claim, parse_budgets, step_statistics
 
@@ -106,6 +107,42 @@ def test_quick_run_against_the_profile_trained_for_its_own_epochs(tmp_path, caps
     reference = results["runs"][-1]
     assert reference["epochs"] == {"1": 1, "2": 1}
     assert reference["budget_min"] == pytest.approx(reference["train_s"] / 60)
+
+
+@pytest.mark.e2e
+def test_quick_run_of_a_candidate_profile_by_its_epochs_judged_on_its_minutes(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    candidate = tmp_path / "cl.yaml"
+    candidate.write_text("{channels_last: true, stage2_epochs: 7}\n")
+    out = tmp_path / "bench"
+    assert main(["bench", "mapping", "--quick", "--no-progress", "--out", str(out),
+                 "--train-config", str(candidate), "--lever-epochs",
+                 "--reference-profile"]) == 0
+    text = capsys.readouterr().out
+    assert "levers trained for their epochs" in text
+    assert "cl: cl 1+1 epochs reaches the reference" in text or \
+        "cl: no budget <= 20 min reaches the reference" in text     # a smoke run's numbers
+    results = json.loads((out / "results.json").read_text())
+    assert [r["label"] for r in results["runs"]] == ["cl 1+1 epochs", "reference cpu 1+1 epochs"]
+    for run in results["runs"]:    # minutes measured, not budgeted
+        assert run["epochs"] == {"1": 1, "2": 1}
+        assert run["budget_min"] == pytest.approx(run["train_s"] / 60)
+    assert yaml.safe_load((out / "cl-1+1-epochs" / "config.yaml").read_text())[
+        "channels_last"] is True
+
+
+def test_lever_epochs_needs_levers(tmp_path, capsys):
+    from structpose_ros.tools.cli import main
+
+    assert main(["bench", "mapping", "--lever-epochs", "--out", str(tmp_path / "out")]) == 2
+    assert "--lever-epochs trains the --train-config files" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_run_longer_than_the_claim_says_how_long_it_took():
+    ok, text = claim([_run(21.5, 0.10, 0.20)], _run(24.0, 0.10, 0.20), by_epochs=True)
+    assert not ok and text == "no run of at most 20 min (21.5 min: 21.5 min)"
 
 
 def test_one_reference_at_a_time(tmp_path, capsys):

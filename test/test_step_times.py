@@ -26,3 +26,16 @@ def test_frozen_layers_get_no_gradient_and_the_rest_still_learns():
     moved = {n for n, p in frozen.net.named_parameters() if not torch.equal(p, before[n])}
     assert not any(n.startswith(("stem.", "layer1.")) for n in moved)
     assert any(n.startswith("layer2.") for n in moved)
+
+
+def test_variants_time_the_precision_training_takes():
+    import torch
+
+    found = variants(96, 80, 2, compile_step=False, precision="bfloat16")
+    baseline = found[0]
+    assert baseline.step is not None
+    before = {n: p.detach().clone() for n, p in baseline.net.named_parameters()}
+    baseline.step()      # autocast forward, float32 loss: the weights (float32) still learn
+    assert all(p.dtype == torch.float32 for p in baseline.net.parameters())
+    assert any(not torch.equal(p, before[n]) for n, p in baseline.net.named_parameters())
+

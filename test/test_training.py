@@ -484,6 +484,29 @@ def test_freezing_the_early_layers_stops_them_and_their_statistics_from_that_sha
         cfg.replace(freeze_early_share=0.0)
 
 
+def test_channels_last_training_takes_the_same_steps_as_contiguous_training(scene, tmp_path):
+    import csv
+
+    base = tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=1, precision="float32",
+                                     keep_checkpoints=0, model_storage="float32")
+    runs = {}
+    for channels_last in (False, True):
+        out = tmp_path / f"run-{channels_last}"
+        result = Trainer(base.replace(channels_last=channels_last), _data(scene, base), out,
+                         progress=False, log=lambda m: None).run()
+        rows = list(csv.DictReader(open(out / "steps.csv")))
+        runs[channels_last] = ([float(r["loss"]) for r in rows],
+                               load_checkpoint(result.model_path).state_dict)
+    (losses, weights), (losses_cl, weights_cl) = runs[False], runs[True]
+    assert len(losses) == len(losses_cl) >= 4     # both stages, every step
+    # The same forward pass, and after one Adam update the same loss to rounding (later
+    # steps drift apart as any rounding does through Adam's normalised updates).
+    np.testing.assert_allclose(losses_cl[0], losses[0], rtol=1e-5)
+    np.testing.assert_allclose(losses_cl[1], losses[1], rtol=1e-3)
+    assert weights_cl.keys() == weights.keys()
+    assert all(v.is_contiguous() for v in weights_cl.values())   # loadable by any network
+
+
 @pytest.mark.e2e
 def test_paper_profile_trains_a_few_steps_at_640x480(tmp_path):
     scene = write_tiny_scene(tmp_path / "room", train_frames=2, test_frames=1, size=(640, 480))

@@ -20,6 +20,8 @@ reference is the largest budget of the list, or with levers the unmodified cpu p
 baseline every lever is measured against (a claim line per lever). ``--reference-profile``
 makes the reference the unmodified cpu profile trained for its own epoch counts instead: the
 accuracy the profile gives as shipped, whatever its training takes on this host.
+``--lever-epochs`` trains each lever once for the epochs its config gives (a candidate
+profile, not a budget), and judges it on the minutes it took here.
 
 Full run (budgets 5, 10, 20, 50): about 90 minutes on 2 CPU cores; ``--quick``: a tiny
 scene and budgets of a few seconds, a smoke run of the harness whose numbers mean nothing.
@@ -52,7 +54,8 @@ _SETS = (("near-path", "near"), ("far", "far"))
 #: The claim's largest budget (minutes) and tolerance against the reference's medians.
 CLAIM_MIN = 20.0
 CLAIM_TOLERANCE = 0.05
-#: ``--quick --reference-profile``: the profile's epochs cut to these (geometry, pose).
+#: ``--quick --reference-profile`` / ``--lever-epochs``: the epochs cut to these (geometry,
+#: pose).
 QUICK_PROFILE_EPOCHS = (1, 1)
 
 
@@ -71,6 +74,8 @@ class MappingOptions:
     #: Levers: TrainConfig YAML files applied over the cpu profile, each trained at every
     #: budget against one reference run of the unmodified profile.
     train_configs: tuple[Path, ...] = ()
+    #: Each lever trains its config's epochs once (budgets unused); its minutes are measured.
+    lever_epochs: bool = False
     seed: int = 0
     device: str = "cpu"
     quick: bool = False
@@ -140,7 +145,8 @@ def claim(runs: list[BudgetRun], reference: BudgetRun,
                           f"far {far:.3f} m (ref {ref_far:.3f}) in <= {CLAIM_MIN:.0f} min")
     best = [r for r in runs if r.budget_min <= CLAIM_MIN]
     if not best:
-        return False, f"no budget of at most {CLAIM_MIN:.0f} min was run"
+        took = ", ".join(f"{r.label}: {r.budget_min:.1f} min" for r in runs)
+        return False, f"no run of at most {CLAIM_MIN:.0f} min ({took})"
     last = best[-1]
     return False, (f"no budget <= {CLAIM_MIN:.0f} min reaches the reference "
                    f"({reference.label}: near {ref_near:.3f} m, far {ref_far:.3f} m) within "
@@ -233,8 +239,10 @@ def run(opts: MappingOptions) -> int:
     out.mkdir(parents=True, exist_ok=True)
     device = select_device(opts.device, log=print)
     host = f"{cpu_line()}; torch {torch.__version__}, {torch.get_num_threads()} threads"
-    print(f"structpose bench mapping{' --quick' if opts.quick else ''}: {out}, budgets "
-          f"{', '.join(f'{b:g}' for b in budgets)} min\n{host}")
+    runs_line = ("levers trained for their epochs" if opts.lever_epochs else
+                 f"budgets {', '.join(f'{b:g}' for b in budgets)} min")
+    print(f"structpose bench mapping{' --quick' if opts.quick else ''}: {out}, {runs_line}\n"
+          f"{host}")
     if opts.scene is None:
         info = render_scene(out, opts.seed, QUICK if opts.quick else MAPPING, opts.progress)
         scene, far = info.root, ("validation", "keep")
@@ -249,6 +257,9 @@ def run(opts: MappingOptions) -> int:
     levers = opts.train_configs or (None,)
     bases = [build_config("cpu", lever).replace(seed=opts.seed, keep_checkpoints=1)
              for lever in levers]
+    if opts.quick and opts.lever_epochs:
+        bases = [b.replace(stage1_epochs=QUICK_PROFILE_EPOCHS[0],
+                           stage2_epochs=QUICK_PROFILE_EPOCHS[1]) for b in bases]
     t0 = time.perf_counter()
     prepared: dict[Any, TrainingData] = {}
     data = _data_for(bases[0], scene, prepared, opts.progress)
@@ -257,10 +268,15 @@ def run(opts: MappingOptions) -> int:
     curves: dict[str, list[BudgetRun]] = {}
     for lever, base in zip(levers, bases):
         prefix = "" if lever is None else f"{lever.stem} "
+        lever_data = _data_for(base, scene, prepared, opts.progress)
+        if lever is not None and opts.lever_epochs:
+            curves[lever.stem] = [_train_and_evaluate(
+                f"{prefix}{base.stage1_epochs}+{base.stage2_epochs} epochs", base, lever_data,
+                scene, far, None, opts, device)]
+            continue
         curves[prefix.strip() or "cpu"] = [
             _train_and_evaluate(f"{prefix}{b:g} min", budget_config(base, 60.0 * b),
-                                _data_for(base, scene, prepared, opts.progress), scene, far, b,
-                                opts, device) for b in budgets]
+                                lever_data, scene, far, b, opts, device) for b in budgets]
     # The reference: the profile's own epochs, else the unmodified curve's largest budget,
     # else (levers only) the unmodified profile at --reference-min, trained once here.
     ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)

@@ -1,11 +1,13 @@
 """``structpose bench mapping --step-times``: what one geometry step costs under each lever.
 
 Times stage-1 optimiser steps (forward, the geometry loss, backward, Adam) of the cpu
-profile's network at its input size and batch on random images and targets (the time of a
+profile's network at its input size and batch, in the precision training takes on this
+machine (``precision: auto``: bfloat16 autocast on a CPU with bf16 units, else float32),
+on random images and targets (the time of a
 step does not depend on the values), under the levers that change the cost of a step but
 not what it computes, or only which pixels it sees:
 
-* ``baseline``: the trainer's step, float32, contiguous tensors;
+* ``baseline``: the trainer's step, contiguous tensors;
 * ``channels-last``: network and images in channels-last memory format;
 * ``torch.compile``: the stage-1 forward compiled (inductor; compile time reported apart);
 * ``freeze stem+layer1`` / ``freeze to layer2``: those trunk layers without gradients (what
@@ -62,11 +64,13 @@ def _batch(width: int, height: int, batch: int, generator: Any) -> dict[str, Any
 
 def _variant(name: str, width: int, height: int, batch_size: int, seed: int,
              channels_last: bool = False, compiled: bool = False,
-             frozen: tuple[str, ...] = (), crop: tuple[int, int] | None = None) -> Variant:
+             frozen: tuple[str, ...] = (), crop: tuple[int, int] | None = None,
+             precision: str = "float32") -> Variant:
     import torch
 
     from structpose_ros.model.config import ModelConfig
     from structpose_ros.model.network import StructPoseNet
+    from structpose_ros.model.precision import autocast
     from structpose_ros.training.losses import geometry_loss
 
     torch.manual_seed(seed)
@@ -86,7 +90,9 @@ def _variant(name: str, width: int, height: int, batch_size: int, seed: int,
     run = torch.compile(net.maps) if compiled else net.maps
 
     def step() -> None:
-        loss = geometry_loss(*run(batch["image"]), batch)
+        with autocast(precision, torch.device("cpu")):
+            scene, prox, prox_half = run(batch["image"])
+        loss = geometry_loss(scene.float(), prox.float(), prox_half.float(), batch)
         opt.zero_grad(set_to_none=True)
         loss.total.backward()
         opt.step()
@@ -95,18 +101,20 @@ def _variant(name: str, width: int, height: int, batch_size: int, seed: int,
 
 
 def variants(width: int, height: int, batch_size: int, seed: int = 0,
-             compile_step: bool = True) -> list[Variant]:
-    """Every variant at ``width`` x ``height`` and ``batch_size``.
+             compile_step: bool = True, precision: str = "float32") -> list[Variant]:
+    """Every variant at ``width`` x ``height`` and ``batch_size``, in ``precision``.
 
     ``compile_step``: try torch.compile (a minute or more of compiling).
     """
-    out = [_variant("baseline", width, height, batch_size, seed),
-           _variant("channels-last", width, height, batch_size, seed, channels_last=True)]
+    out = [_variant("baseline", width, height, batch_size, seed, precision=precision),
+           _variant("channels-last", width, height, batch_size, seed, channels_last=True,
+                    precision=precision)]
     t0 = time.perf_counter()
     try:
         if not compile_step:
             raise RuntimeError("not asked for")
-        compiled = _variant("torch.compile", width, height, batch_size, seed, compiled=True)
+        compiled = _variant("torch.compile", width, height, batch_size, seed, compiled=True,
+                            precision=precision)
         assert compiled.step is not None
         compiled.step()                         # compiles forward and backward
         compiled.note = f"compiled in {time.perf_counter() - t0:.0f} s"
@@ -115,11 +123,11 @@ def variants(width: int, height: int, batch_size: int, seed: int = 0,
                            f"not available: {type(err).__name__}: {str(err).splitlines()[0]}"
                            if str(err) else f"not available: {type(err).__name__}")
     out.append(compiled)
-    out += [_variant(name, width, height, batch_size, seed, frozen=modules)
-            for name, modules in FREEZE.items()]
+    out += [_variant(name, width, height, batch_size, seed, frozen=modules,
+                     precision=precision) for name, modules in FREEZE.items()]
     if CROP_PX[0] <= width and CROP_PX[1] <= height:
         out.append(_variant(f"crop {CROP_PX[0]}x{CROP_PX[1]}", width, height, batch_size,
-                            seed, crop=CROP_PX))
+                            seed, crop=CROP_PX, precision=precision))
     return out
 
 
@@ -161,15 +169,17 @@ def run(rounds: int = 3, steps: int = 4) -> int:
     import torch
 
     from structpose_ros.bench.latency import cpu_line
+    from structpose_ros.model.precision import resolve_precision
     from structpose_ros.training.config import build_config
 
     cfg = build_config("cpu", None)
     width, height = cfg.input_size
+    precision, why = resolve_precision(cfg.precision, torch.device("cpu"))
     print(f"structpose bench mapping --step-times: geometry steps of the cpu profile "
-          f"({width}x{height}, batch {cfg.batch_size}, float32), {rounds} rounds x {steps} "
-          f"steps per variant\n{cpu_line()}; torch {torch.__version__}, "
+          f"({width}x{height}, batch {cfg.batch_size}, {precision}: {why}), {rounds} rounds x "
+          f"{steps} steps per variant\n{cpu_line()}; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads", flush=True)
-    found = variants(width, height, cfg.batch_size)
+    found = variants(width, height, cfg.batch_size, precision=precision)
     times = time_variants(found, rounds, steps)
     print(table(found, times, cfg.batch_size))
     return 0

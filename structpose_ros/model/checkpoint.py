@@ -130,7 +130,8 @@ def update_extra(path: str | Path, changes: dict[str, Any]) -> Path:
 
 
 def _stored(t: torch.Tensor, half: bool) -> torch.Tensor:
-    """``t`` as stored: with ``half``, float16 for large float32 tensors that fit its range."""
+    """``t`` as stored: contiguous, and with ``half`` float16 where large and in range."""
+    t = t.contiguous()     # a network trained channels-last stores what any network loads
     if half and t.dtype == torch.float32 and t.numel() >= HALF_MIN_ELEMENTS and \
             float(t.abs().max()) < _FLOAT16_MAX:
         return t.half()

@@ -27,6 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference-profile", action="store_true",
                         help="the reference trains the unmodified cpu profile for its own "
                              "epochs (30 + 10), whatever they take here, instead of minutes")
+    parser.add_argument("--lever-epochs", action="store_true",
+                        help="each --train-config trains once for the epochs it gives (a "
+                             "candidate profile; --budgets unused), judged on the minutes it "
+                             "takes here")
     parser.add_argument("--far-split", default="test", choices=("test", "validation"),
                         help="SCENE's split of far views (default %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-mapping"),
@@ -65,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
         print("structpose bench mapping: --reference-min and --reference-profile both name "
               "the reference; give one", file=sys.stderr)
         return 2
+    if args.lever_epochs and not args.train_config:
+        print("structpose bench mapping: --lever-epochs trains the --train-config files; give "
+              "one or more", file=sys.stderr)
+        return 2
     names = [p.stem for p in args.train_config]
     if len(set(names)) < len(names) or "cpu" in names:
         print(f"structpose bench mapping: --train-config files need distinct names other than "
@@ -72,5 +80,5 @@ def run(args: argparse.Namespace) -> int:
         return 2
     return mapping.run(mapping.MappingOptions(
         args.scene, budgets, args.reference_min, args.reference_profile, args.out,
-        args.far_split, tuple(args.train_config), args.seed, args.device, args.quick,
-        not args.no_progress))
+        args.far_split, tuple(args.train_config), args.lever_epochs, args.seed, args.device,
+        args.quick, not args.no_progress))

@@ -91,6 +91,11 @@ class TrainConfig:
     #: and all of stage 2: a step skips their backward pass. One process only (not with
     #: ``--nproc``). A lever of ``bench mapping`` (README "How long to map").
     freeze_early_share: float = 1.0
+    #: Network weights and images in channels-last memory format in both stages: the same
+    #: computation up to rounding, fewer reorders in the convolutions (1.12x the geometry
+    #: steps a second in bfloat16 on a 2-core AMD EPYC with bf16 units, 1.06x in float32 on
+    #: an AVX2 one: ``bench mapping --step-times``). Checkpoints do not depend on it.
+    channels_last: bool = False
     #: Weight of the half-resolution (1/16) depth term.
     alpha_half_depth: float = 0.5
     #: Ablation: count only cells with valid depth in L_geom (the paper trains without a mask).

@@ -299,12 +299,16 @@ class Trainer:
         cfg = self.config
         torch.manual_seed(cfg.seed)
         if self.map_to_update is not None:
-            return self.map_to_update.build_network().to(self.device)
-        net = StructPoseNet(cfg.model)
-        if cfg.backbone_weights:
-            load_backbone_weights(net, cfg.backbone_weights)
-            self.log(f"backbone initialised from {cfg.backbone_weights}")
-        net.set_scene_statistics(list(self.data.stats.scene_mean), self.data.stats.mean_depth)
+            net = self.map_to_update.build_network()
+        else:
+            net = StructPoseNet(cfg.model)
+            if cfg.backbone_weights:
+                load_backbone_weights(net, cfg.backbone_weights)
+                self.log(f"backbone initialised from {cfg.backbone_weights}")
+            net.set_scene_statistics(list(self.data.stats.scene_mean),
+                                     self.data.stats.mean_depth)
+        if cfg.channels_last:
+            net = net.to(memory_format=torch.channels_last)
         return net.to(self.device)
 
     def _map_to_update(self, path: str) -> Checkpoint:
@@ -680,16 +684,19 @@ class Trainer:
         ``model`` is :meth:`stage_model` of ``net``.
         """
         cfg = self.config
+        image = batch["image"]
+        if cfg.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
         if stage == 1:
             with autocast(self.precision, self.device):
-                scene, prox, prox_half = model(1, batch["image"], batch["K"])
+                scene, prox, prox_half = model(1, image, batch["K"])
             loss = geometry_loss(scene.float(), prox.float(), prox_half.float(), batch,
                                  cfg.alpha_half_depth, cfg.mask_loss)
             self._update(net, opt, loss.total)
             return {"loss": float(loss.total.detach()), "scene_l1": float(loss.scene),
                     "depth_l1": float(loss.depth), "depth_half_l1": float(loss.depth_half)}
         with autocast(self.precision, self.device):
-            scene_coords, prox, depth, cam, weights = model(2, batch["image"], batch["K"])
+            scene_coords, prox, depth, cam, weights = model(2, image, batch["K"])
         out = NetworkOutput(scene_coords, prox, prox.new_empty(0), depth, cam, weights)
         if self.precision != "float32":
             out = out.float()
