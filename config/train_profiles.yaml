@@ -36,6 +36,7 @@ paper:
   stage1_crop_height: 0
   stage1_crop_share: 0.0
   freeze_early_share: 1.0
+  channels_last: false
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0
@@ -107,6 +108,7 @@ cpu:
   stage1_crop_height: 0
   stage1_crop_share: 0.0
   freeze_early_share: 1.0
+  channels_last: false
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0
@@ -178,6 +180,7 @@ demo:
   stage1_crop_height: 0
   stage1_crop_share: 0.0
   freeze_early_share: 1.0
+  channels_last: false
   alpha_half_depth: 0.5
   mask_loss: false
   stage1_time_budget_s: 0.0

@@ -143,6 +143,8 @@ def test_lever_epochs_needs_levers(tmp_path, capsys):
 def test_a_run_longer_than_the_claim_says_how_long_it_took():
     ok, text = claim([_run(21.5, 0.10, 0.20)], _run(24.0, 0.10, 0.20), by_epochs=True)
     assert not ok and text == "no run of at most 20 min (21.5 min: 21.5 min)"
+    ok, text = claim([_run(19.8086, 0.10, 0.22)], _run(24.0, 0.10, 0.20), by_epochs=True)
+    assert not ok and text.endswith("at 19.8 min near +0.0%, far +10.0%")   # minutes measured
 
 
 def test_one_reference_at_a_time(tmp_path, capsys):

@@ -150,7 +150,7 @@ def claim(runs: list[BudgetRun], reference: BudgetRun,
     last = best[-1]
     return False, (f"no budget <= {CLAIM_MIN:.0f} min reaches the reference "
                    f"({reference.label}: near {ref_near:.3f} m, far {ref_far:.3f} m) within "
-                   f"{CLAIM_TOLERANCE:.0%}; at {last.budget_min:g} min near "
+                   f"{CLAIM_TOLERANCE:.0%}; at {round(last.budget_min, 1):g} min near "
                    f"{last.near['median_position_m'] / ref_near - 1:+.1%}, far "
                    f"{last.far['median_position_m'] / ref_far - 1:+.1%}")
 

@@ -3,9 +3,9 @@
 Times stage-1 optimiser steps (forward, the geometry loss, backward, Adam) of the cpu
 profile's network at its input size and batch, in the precision training takes on this
 machine (``precision: auto``: bfloat16 autocast on a CPU with bf16 units, else float32),
-on random images and targets (the time of a
-step does not depend on the values), under the levers that change the cost of a step but
-not what it computes, or only which pixels it sees:
+on random images and targets (the time of a step does not depend on the values), under
+the levers that change the cost of a step but not what it computes, or only which pixels
+it sees:
 
 * ``baseline``: the trainer's step, contiguous tensors;
 * ``channels-last``: network and images in channels-last memory format;

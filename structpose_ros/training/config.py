@@ -92,9 +92,9 @@ class TrainConfig:
     #: ``--nproc``). A lever of ``bench mapping`` (README "How long to map").
     freeze_early_share: float = 1.0
     #: Network weights and images in channels-last memory format in both stages: the same
-    #: computation up to rounding, fewer reorders in the convolutions (1.12x the geometry
-    #: steps a second in bfloat16 on a 2-core AMD EPYC with bf16 units, 1.06x in float32 on
-    #: an AVX2 one: ``bench mapping --step-times``). Checkpoints do not depend on it.
+    #: computation up to rounding (geometry steps 1.07-1.11x as fast in bfloat16 on a 2-core
+    #: AMD EPYC with bf16 units, 1.06x in float32 on an AVX2 one; pose steps alike: README
+    #: "How long to map"). Checkpoints are stored contiguous either way.
     channels_last: bool = False
     #: Weight of the half-resolution (1/16) depth term.
     alpha_half_depth: float = 0.5
