@@ -38,4 +38,3 @@ def test_variants_time_the_precision_training_takes():
     baseline.step()      # autocast forward, float32 loss: the weights (float32) still learn
     assert all(p.dtype == torch.float32 for p in baseline.net.parameters())
     assert any(not torch.equal(p, before[n]) for n, p in baseline.net.named_parameters())
-
