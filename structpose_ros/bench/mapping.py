@@ -223,6 +223,18 @@ def _train_and_evaluate(label: str, config: TrainConfig, data: TrainingData, sce
     return run
 
 
+def _by_epochs(prefix: str, config: TrainConfig, scene: Path, far: tuple[str, str],
+               prepared: dict[Any, TrainingData], opts: MappingOptions, device: Any
+               ) -> BudgetRun:
+    """``config`` trained for its own epochs (``--quick``: :data:`QUICK_PROFILE_EPOCHS`)."""
+    if opts.quick:
+        config = config.replace(stage1_epochs=QUICK_PROFILE_EPOCHS[0],
+                                stage2_epochs=QUICK_PROFILE_EPOCHS[1])
+    return _train_and_evaluate(f"{prefix}{config.stage1_epochs}+{config.stage2_epochs} epochs",
+                               config, _data_for(config, scene, prepared, opts.progress), scene,
+                               far, None, opts, device)
+
+
 def run(opts: MappingOptions) -> int:
     """Run the benchmark, print its table and claim, write the curve."""
     import torch
@@ -257,9 +269,6 @@ def run(opts: MappingOptions) -> int:
     levers = opts.train_configs or (None,)
     bases = [build_config("cpu", lever).replace(seed=opts.seed, keep_checkpoints=1)
              for lever in levers]
-    if opts.quick and opts.lever_epochs:
-        bases = [b.replace(stage1_epochs=QUICK_PROFILE_EPOCHS[0],
-                           stage2_epochs=QUICK_PROFILE_EPOCHS[1]) for b in bases]
     t0 = time.perf_counter()
     prepared: dict[Any, TrainingData] = {}
     data = _data_for(bases[0], scene, prepared, opts.progress)
@@ -268,26 +277,19 @@ def run(opts: MappingOptions) -> int:
     curves: dict[str, list[BudgetRun]] = {}
     for lever, base in zip(levers, bases):
         prefix = "" if lever is None else f"{lever.stem} "
-        lever_data = _data_for(base, scene, prepared, opts.progress)
         if lever is not None and opts.lever_epochs:
-            curves[lever.stem] = [_train_and_evaluate(
-                f"{prefix}{base.stage1_epochs}+{base.stage2_epochs} epochs", base, lever_data,
-                scene, far, None, opts, device)]
+            curves[lever.stem] = [_by_epochs(prefix, base, scene, far, prepared, opts, device)]
             continue
         curves[prefix.strip() or "cpu"] = [
             _train_and_evaluate(f"{prefix}{b:g} min", budget_config(base, 60.0 * b),
-                                lever_data, scene, far, b, opts, device) for b in budgets]
+                                _data_for(base, scene, prepared, opts.progress), scene, far, b,
+                                opts, device) for b in budgets]
     # The reference: the profile's own epochs, else the unmodified curve's largest budget,
     # else (levers only) the unmodified profile at --reference-min, trained once here.
     ref = build_config("cpu").replace(seed=opts.seed, keep_checkpoints=1)
     separate = opts.reference_profile or "cpu" not in curves
     if opts.reference_profile:
-        if opts.quick:
-            ref = ref.replace(stage1_epochs=QUICK_PROFILE_EPOCHS[0],
-                              stage2_epochs=QUICK_PROFILE_EPOCHS[1])
-        reference = _train_and_evaluate(
-            f"reference cpu {ref.stage1_epochs}+{ref.stage2_epochs} epochs", ref,
-            _data_for(ref, scene, prepared, opts.progress), scene, far, None, opts, device)
+        reference = _by_epochs("reference cpu ", ref, scene, far, prepared, opts, device)
     elif not separate:
         reference = curves["cpu"][-1]
     else:
