@@ -156,6 +156,20 @@ def test_evaluate_command_runs_pnp_and_uniform_variants(scene, checkpoint, tmp_p
                  "--uniform-weights", "--out", str(tmp_path / "x")]) == 1
 
 
+def test_evaluate_runs_the_network_in_the_precision_asked_for(scene, checkpoint, tmp_path,
+                                                              capsys):
+    from structpose_ros.tools.evaluate import build_estimator
+
+    assert build_estimator(checkpoint, precision="float32").reloc.precision == "float32"
+    assert main(["evaluate", str(checkpoint), str(scene), "--precision", "float32",
+                 "--out", str(tmp_path / "f32"), "--no-progress", "--examples", "0"]) == 0
+    assert main(["evaluate", str(checkpoint), str(scene), "--method", "pnp", "--precision",
+                 "float32", "--out", str(tmp_path / "pnp")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == ("structpose evaluate: --precision float32 applies to structpose "
+                       "checkpoints with --method structpose only")
+
+
 def test_kendall_loss_by_hand_and_invariant_to_the_quaternion_sign():
     t_pred, t_gt = torch.tensor([[1.0, 2.0, 3.0]]), torch.tensor([[1.5, 2.0, 2.0]])
     q = torch.tensor([[0.0, 0.0, 0.6, 0.8]])

@@ -23,7 +23,7 @@ from structpose_ros.training.dataset import GeometryDataset, TrainingData, colla
 from structpose_ros.training.distributed import World
 from structpose_ros.training.losses import geometry_loss, pose_loss
 from structpose_ros.training.sources import FrameSource, SourceConfig, SourceError
-from structpose_ros.training.trainer import FROZEN_MODULES, Trainer, TrainingError
+from structpose_ros.training.trainer import FROZEN_MODULES, TRUNK_MODULES, Trainer, TrainingError
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -482,6 +482,23 @@ def test_freezing_the_early_layers_stops_them_and_their_statistics_from_that_sha
                 log=lambda m: None, world=World(rank=0, size=2))
     with pytest.raises(tc.ConfigError, match="freeze_early_share must be in"):
         cfg.replace(freeze_early_share=0.0)
+
+
+def test_a_pose_stage_with_the_trunk_frozen_trains_only_the_decoder_heads_and_weighting(
+        scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=1,
+                                    stage2_freeze_trunk=True, keep_checkpoints=0,
+                                    save_geometry_model=True, model_storage="float32")
+    result = Trainer(cfg, _data(scene, cfg), tmp_path / "run", progress=False,
+                     log=lambda m: None).run()
+    before = load_checkpoint(result.geometry_path).state_dict
+    after = load_checkpoint(result.model_path).state_dict
+    trunk = [k for k in before if k.split(".")[0] in TRUNK_MODULES]
+    assert len(trunk) > 100
+    for name in trunk:
+        assert torch.equal(before[name], after[name]), name
+    for name in ("scene_head.0.weight", "up8.expand.0.weight", "weight_net.0.weight"):
+        assert not torch.equal(before[name], after[name]), name
 
 
 def test_channels_last_training_takes_the_same_steps_as_contiguous_training(scene, tmp_path):

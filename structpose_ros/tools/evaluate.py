@@ -8,6 +8,7 @@ Examples::
     structpose evaluate runs/kitchen/posenet.pt scenes/kitchen           # PoseNet baseline
     structpose evaluate runs/site/model.pt site_day2.mcap --tf-world-frame map
     structpose evaluate runs/kitchen/model.pt scenes/kitchen --photometric all
+    structpose evaluate runs/kitchen/model.pt scenes/kitchen --precision float32
     structpose evaluate site.yaml scenes/floor2 --expect-map floor2     # a map set
 
 Writes ``frames.csv``, ``summary.json``, ``cumulative_errors.png`` and ``examples.png`` to
@@ -28,7 +29,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from structpose_ros.model.config import SOLVERS
+from structpose_ros.model.config import PRECISIONS, SOLVERS
 from structpose_ros.tools.options import (
     add_map_set_arguments,
     add_source_arguments,
@@ -67,14 +68,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help="output folder")
     parser.add_argument("--examples", type=int, default=4, help="frames in examples.png")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    parser.add_argument("--precision", choices=tuple(PRECISIONS), default="auto",
+                        help="the network's arithmetic (auto: what the node would run here; "
+                             "float32 to compare models trained on different machines)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_source_arguments(parser, "test")
 
 
 def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weights: bool = False,
                     device: str = "cpu", pnp_threshold_px: float = 0.0, solver: str = "",
-                    measured_depth: bool = False, map_hint: str = "", expect_map: str = ""
-                    ) -> Estimator:
+                    measured_depth: bool = False, map_hint: str = "", expect_map: str = "",
+                    precision: str = "auto") -> Estimator:
     """The estimator a checkpoint (or map set file) and the flags describe."""
     from structpose_ros.baselines.pnp import PnPConfig, PnPEstimator
     from structpose_ros.baselines.posenet import PoseNetEstimator, is_posenet_checkpoint
@@ -88,7 +92,7 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
             raise ValueError(f"{checkpoint}: --method pnp and --uniform-weights do not apply to "
                              "a map set")
         maps = MapSet(checkpoint, "map", lambda path: Relocalizer(
-            path, device, log=lambda _m: None, solver=solver or None))
+            path, device, log=lambda _m: None, solver=solver or None, precision=precision))
         maps.restrict(map_hint)
         return MapSetEstimator(maps, expect_map, measured_depth)
     if map_hint or expect_map:
@@ -98,6 +102,9 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
     if measured_depth and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
         raise ValueError("--measured-depth applies to structpose checkpoints with --method "
                          "structpose only")
+    if precision != "auto" and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
+        raise ValueError(f"--precision {precision} applies to structpose checkpoints with "
+                         "--method structpose only")
     if is_posenet_checkpoint(checkpoint):
         if method != "structpose" or uniform_weights:
             raise ValueError(f"{checkpoint}: a PoseNet checkpoint has no scene coordinates or "
@@ -108,7 +115,7 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
             raise ValueError("--uniform-weights does not apply to --method pnp")
         return PnPEstimator(checkpoint, device, PnPConfig(reprojection_error_px=pnp_threshold_px))
     return StructposeEstimator(checkpoint, device, uniform_weights=uniform_weights,
-                               solver=solver, measured_depth=measured_depth)
+                               solver=solver, measured_depth=measured_depth, precision=precision)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -128,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
         changes = _changes(args.photometric)
         estimator = build_estimator(args.checkpoint, args.method, args.uniform_weights,
                                     args.device, args.pnp_threshold_px, args.solver,
-                                    args.measured_depth, args.map_hint, args.expect_map)
+                                    args.measured_depth, args.map_hint, args.expect_map,
+                                    args.precision)
         source = FrameSource(args.source, source_config_from_args(
             args, depth="required" if args.measured_depth else "expected"))
         print(f"structpose evaluate: {estimator.name} on {source.describe()}")

@@ -82,7 +82,7 @@ RESUMABLE_CHANGES = ("workers", "keep_checkpoints")
 #: Settings that only stage 2 reads: they may also differ when resuming from a complete
 #: stage 1 (trying pose-stage settings on one geometry stage).
 STAGE2_FIELDS = ("stage2_epochs", "stage2_lr_weights", "stage2_lr_other", "stage2_schedule",
-                 "novel_view_probability_stage2", "stage2_time_budget_s",
+                 "stage2_freeze_trunk", "novel_view_probability_stage2", "stage2_time_budget_s",
                  "stage2_through_solver", "shift_stage2", "solver", "solver_iterations",
                  "solver_scale_m", "solver_depth_prior")
 
@@ -103,15 +103,18 @@ def set_batchnorm_eval(net: torch.nn.Module) -> int:
 
 #: The trunk modules ``TrainConfig.freeze_early_share`` stops training, input first.
 FROZEN_MODULES = ("stem", "layer1")
+#: The whole ResNet trunk, which ``TrainConfig.stage2_freeze_trunk`` keeps out of stage 2.
+TRUNK_MODULES = ("stem", "layer1", "layer2", "layer3", "layer4")
 
 
-def freeze_early_layers(net: StructPoseNet) -> None:
-    """Take :data:`FROZEN_MODULES` out of training: no gradients, batch-norm statistics fixed.
+def freeze_early_layers(net: StructPoseNet, modules: tuple[str, ...] = FROZEN_MODULES) -> None:
+    """Take ``modules`` out of training: no gradients, batch-norm statistics fixed.
 
     Idempotent; call it after every ``net.train()`` (which would put their batch norm back
-    in training mode). Adam skips the parameters, whose gradients stay None.
+    in training mode). Adam skips the parameters, whose gradients stay None; with no
+    parameter before them training, their forward pass records nothing for backward.
     """
-    for name in FROZEN_MODULES:
+    for name in modules:
         module = getattr(net, name)
         module.eval()
         for p in module.parameters():
@@ -539,6 +542,8 @@ class Trainer:
         schedule = cfg.stage1_schedule if stage == 1 else cfg.stage2_schedule
         dataset = GeometryDataset(self.data, cfg, augment=True, stage=stage)
         n, bs = len(dataset), cfg.batch_size
+        if stage == 2 and cfg.stage2_freeze_trunk:
+            freeze_early_layers(net, TRUNK_MODULES)   # before DDP, which registers the rest
         model = self.stage_model(net)
         steps_per_epoch = max(1, n // bs)
         name = "geometry" if stage == 1 else "pose"
