@@ -45,6 +45,7 @@ paper:
   stage2_lr_other: 1.0e-06
   stage2_schedule: constant
   stage2_time_budget_s: 0.0
+  stage2_freeze_trunk: false
   solver:
     name: robust
     iterations: 3
@@ -117,6 +118,7 @@ cpu:
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
+  stage2_freeze_trunk: false
   solver:
     name: robust
     iterations: 3
@@ -189,6 +191,7 @@ demo:
   stage2_lr_other: 1.0e-05
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
+  stage2_freeze_trunk: false
   solver:
     name: robust
     iterations: 3
