@@ -111,7 +111,8 @@ class TrainConfig:
     stage2_time_budget_s: float = 0.0
     #: The pose stage leaves the ResNet trunk (stem to layer4) as the geometry stage left it:
     #: the decoder, the heads and the weighting CNN train, and a step skips the trunk's
-    #: backward pass (2.3x the pose steps a second on 2 CPU cores: README "How long to map").
+    #: backward pass (2.3x the pose steps a second on 2 CPU cores; it cost near-path accuracy
+    #: on the room and the real kitchen, so no profile sets it: README "How long to map").
     stage2_freeze_trunk: bool = False
     # -- pose solver (stored in model.pt; structpose_ros/model/solver.py) ----------------
     #: The run-time solver stored in model.pt (structpose_ros.model.config.SolverConfig,
