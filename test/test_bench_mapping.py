@@ -6,7 +6,13 @@ import json
 import pytest
 import yaml
 
-from structpose_ros.bench.mapping import BudgetRun, claim, parse_budgets, step_statistics
+from structpose_ros.bench.mapping import (
+    BudgetRun,
+    claim,
+    far_split_of,
+    parse_budgets,
+    step_statistics,
+)
 
 
 def _run(minutes, near_m, far_m):
@@ -21,6 +27,14 @@ def test_budgets_are_increasing_positive_minutes():
     for bad in ("", "5,,10", "10,5", "0,5", "-1", "5,5", "nan", "five"):
         with pytest.raises(ValueError, match="--budgets"):
             parse_budgets(bad)
+
+
+def test_a_scene_s_far_set_is_its_validation_split_where_it_has_one(tmp_path):
+    (tmp_path / "TestSplit.txt").write_text("sequence2\n")
+    assert far_split_of(tmp_path) == "test"
+    (tmp_path / "ValidationSplit.txt").write_text("sequence3\n")
+    assert far_split_of(tmp_path) == "validation"
+    assert far_split_of(tmp_path, "test") == "test"
 
 
 def test_claim_names_the_smallest_budget_within_five_percent_of_the_reference():

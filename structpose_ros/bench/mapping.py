@@ -70,7 +70,9 @@ class MappingOptions:
     #: The reference trains the cpu profile's own epochs (not minutes); its time is measured.
     reference_profile: bool = False
     out: Path = Path("runs/bench-mapping")
-    far_split: str = "test"     # of a SCENE folder; the synthetic room uses its validation
+    #: SCENE's split of far views; "": its validation split where it has one (levers are
+    #: chosen on validation frames), else its test split. The synthetic room: its validation.
+    far_split: str = ""
     #: Levers: TrainConfig YAML files applied over the cpu profile, each trained at every
     #: budget against one reference run of the unmodified profile.
     train_configs: tuple[Path, ...] = ()
@@ -109,6 +111,15 @@ def parse_budgets(text: str) -> tuple[float, ...]:
             list(values) != sorted(set(values)):
         raise ValueError(f"--budgets: expected increasing positive minutes, got {text!r}")
     return values
+
+
+def far_split_of(scene: Path, asked: str = "") -> str:
+    """SCENE's split of far views: ``asked``, else validation where it has one, else test."""
+    from structpose_ros.datasets.sevenscenes import SPLIT_FILES
+
+    if asked:
+        return asked
+    return "validation" if (scene / SPLIT_FILES["validation"]).is_file() else "test"
 
 
 def step_statistics(steps_csv: Path, batch_size: int) -> dict[str, float]:
@@ -263,8 +274,9 @@ def run(opts: MappingOptions) -> int:
                       f"frames; far set: its validation sequence, a median {gap_m:.3f} m / "
                       f"{gap_deg:.1f} deg from the nearest training frame")
     else:
-        scene, far = opts.scene, (opts.far_split, "keep")
-        scene_line = f"scene {scene}; far set: its {opts.far_split} split"
+        split = far_split_of(opts.scene, opts.far_split)
+        scene, far = opts.scene, (split, "keep")
+        scene_line = f"scene {scene}; far set: its {split} split"
     print(scene_line)
     levers = opts.train_configs or (None,)
     bases = [build_config("cpu", lever).replace(seed=opts.seed, keep_checkpoints=1)

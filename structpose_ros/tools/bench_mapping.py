@@ -31,8 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="each --train-config trains once for the epochs it gives (a "
                              "candidate profile; --budgets unused), judged on the minutes it "
                              "takes here")
-    parser.add_argument("--far-split", default="test", choices=("test", "validation"),
-                        help="SCENE's split of far views (default %(default)s)")
+    parser.add_argument("--far-split", default="", choices=("test", "validation"),
+                        help="SCENE's split of far views (default: validation where SCENE "
+                             "has a ValidationSplit.txt, else test)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-mapping"),
                         help="working folder (scene, runs, curve; default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="scene and training seed")
