@@ -99,12 +99,11 @@ def build_estimator(checkpoint: Path, method: str = "structpose", uniform_weight
         raise ValueError(f"--map-hint and --expect-map need a map set, got the checkpoint "
                          f"{checkpoint}")
 
-    if measured_depth and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
-        raise ValueError("--measured-depth applies to structpose checkpoints with --method "
-                         "structpose only")
-    if precision != "auto" and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
-        raise ValueError(f"--precision {precision} applies to structpose checkpoints with "
-                         "--method structpose only")
+    for flag, given in (("--measured-depth", measured_depth),
+                        (f"--precision {precision}", precision != "auto")):
+        if given and (method != "structpose" or is_posenet_checkpoint(checkpoint)):
+            raise ValueError(f"{flag} applies to structpose checkpoints with --method "
+                             "structpose only")
     if is_posenet_checkpoint(checkpoint):
         if method != "structpose" or uniform_weights:
             raise ValueError(f"{checkpoint}: a PoseNet checkpoint has no scene coordinates or "

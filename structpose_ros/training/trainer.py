@@ -107,7 +107,7 @@ FROZEN_MODULES = ("stem", "layer1")
 TRUNK_MODULES = ("stem", "layer1", "layer2", "layer3", "layer4")
 
 
-def freeze_early_layers(net: StructPoseNet, modules: tuple[str, ...] = FROZEN_MODULES) -> None:
+def freeze_layers(net: StructPoseNet, modules: tuple[str, ...] = FROZEN_MODULES) -> None:
     """Take ``modules`` out of training: no gradients, batch-norm statistics fixed.
 
     Idempotent; call it after every ``net.train()`` (which would put their batch norm back
@@ -543,7 +543,7 @@ class Trainer:
         dataset = GeometryDataset(self.data, cfg, augment=True, stage=stage)
         n, bs = len(dataset), cfg.batch_size
         if stage == 2 and cfg.stage2_freeze_trunk:
-            freeze_early_layers(net, TRUNK_MODULES)   # before DDP, which registers the rest
+            freeze_layers(net, TRUNK_MODULES)   # before DDP, which registers the rest
         model = self.stage_model(net)
         steps_per_epoch = max(1, n // bs)
         name = "geometry" if stage == 1 else "pose"
@@ -635,7 +635,7 @@ class Trainer:
         """
         cfg = self.config
         if cfg.freeze_early_share < 1 and (stage == 2 or progress >= cfg.freeze_early_share):
-            freeze_early_layers(net)
+            freeze_layers(net)
         if stage == 1 and progress < cfg.stage1_crop_share:
             return self._crop(batch, epoch, k)
         return batch
