@@ -35,6 +35,9 @@ paper:
   stage1_crop_width: 0
   stage1_crop_height: 0
   stage1_crop_share: 0.0
+  stage1_low_res_width: 0
+  stage1_low_res_height: 0
+  stage1_low_res_share: 0.0
   freeze_early_share: 1.0
   channels_last: false
   alpha_half_depth: 0.5
@@ -108,6 +111,9 @@ cpu:
   stage1_crop_width: 0
   stage1_crop_height: 0
   stage1_crop_share: 0.0
+  stage1_low_res_width: 0
+  stage1_low_res_height: 0
+  stage1_low_res_share: 0.0
   freeze_early_share: 1.0
   channels_last: false
   alpha_half_depth: 0.5
@@ -181,6 +187,9 @@ demo:
   stage1_crop_width: 0
   stage1_crop_height: 0
   stage1_crop_share: 0.0
+  stage1_low_res_width: 0
+  stage1_low_res_height: 0
+  stage1_low_res_share: 0.0
   freeze_early_share: 1.0
   channels_last: false
   alpha_half_depth: 0.5

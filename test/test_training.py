@@ -837,6 +837,61 @@ def test_crops_off_the_grid_or_outside_the_image_and_a_whole_stage_of_warmup_are
         tc.profile("cpu").replace(**TINY, stage1_crop_share=0.5, **fields)
 
 
+@pytest.mark.parametrize("fields, words", [
+    ({"stage1_low_res_width": 36, "stage1_low_res_height": 24}, "multiples of 8 below"),
+    ({"stage1_low_res_width": 64, "stage1_low_res_height": 48}, "multiples of 8 below"),
+    ({"stage1_low_res_width": 80, "stage1_low_res_height": 24}, "multiples of 8 below"),
+    ({"stage1_low_res_width": 32, "stage1_low_res_height": 24, "stage1_low_res_share": 1.0},
+     "stage1_low_res_share must be in [0, 1)"),
+    ({"stage1_low_res_width": 32, "stage1_low_res_height": 24, "stage1_crop_share": 0.5,
+      "stage1_crop_width": 32, "stage1_crop_height": 32}, "cannot both be set"),
+])
+def test_a_low_resolution_size_off_the_grid_not_smaller_or_with_crops_is_refused(fields, words):
+    with pytest.raises(tc.ConfigError, match=__import__("re").escape(words)):
+        tc.profile("cpu").replace(**{"stage1_low_res_share": 0.5, **TINY, **fields})
+
+
+def test_frames_at_a_low_resolution_are_prepared_as_at_that_input_size_and_shift_as_far(scene):
+    cfg = tc.profile("cpu").replace(**TINY, shift_max_px=16)
+    data = TrainingData(FrameSource(scene, SourceConfig(split="train")), cfg.input_size,
+                        progress=False, extra_sizes=((32, 24),))
+    low = data.at_size((32, 24))
+    direct = _data(scene, cfg.replace(input_width=32, input_height=24))
+    assert low.input_size == (32, 24) and len(low) == len(data) and low.stats == data.stats
+    np.testing.assert_array_equal(low.K_input, direct.K_input)
+    for a, b in zip(low.frames, direct.frames, strict=True):
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.scene8, b.scene8)
+        np.testing.assert_array_equal(a.depth8, b.depth8)
+    assert data.frames[0].rgb.shape == (48, 64, 3)   # the input size's frames are untouched
+    assert data.at_size((48, 32)).frames[1].rgb.shape == (32, 48, 3)   # read once more
+    assert list(GeometryDataset(data, cfg).shifts) == [-16, -8, 0, 8, 16]
+    assert list(GeometryDataset(low, cfg).shifts) == [-8, 0, 8]
+
+
+def test_stage1_trains_on_low_resolution_frames_for_its_share_then_at_the_input_size(
+        scene, tmp_path):
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=1,
+                                    stage1_low_res_width=32, stage1_low_res_height=24,
+                                    stage1_low_res_share=0.5, keep_checkpoints=1)
+    seen: list[tuple[int, tuple[int, ...], tuple[int, ...]]] = []
+
+    class Spy(Trainer):
+        def step(self, model, net, opt, stage, batch):
+            seen.append((stage, tuple(batch["image"].shape[-2:]),
+                         tuple(batch["scene8"].shape[-2:])))
+            return super().step(model, net, opt, stage, batch)
+
+    data = TrainingData(FrameSource(scene, SourceConfig(split="train")), cfg.input_size,
+                        progress=False, extra_sizes=cfg.extra_input_sizes)
+    Spy(cfg, data, tmp_path / "run", progress=False, log=lambda m: None).run()
+    stage1 = [shapes for stage, *shapes in seen if stage == 1]
+    half = len(stage1) // 2
+    assert {tuple(s) for s in stage1[:half]} == {((24, 32), (3, 4))}
+    assert {tuple(s) for s in stage1[half:]} == {((48, 64), (6, 8))}
+    assert {(img, grid) for stage, img, grid in seen if stage == 2} == {((48, 64), (6, 8))}
+
+
 def test_stage1_trains_on_crops_for_its_crop_share_then_on_whole_images(scene, tmp_path):
     cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=1,
                                     stage1_crop_width=32, stage1_crop_height=32,

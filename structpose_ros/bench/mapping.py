@@ -187,13 +187,14 @@ def _prepare(scene: Path, config: TrainConfig, progress: bool) -> TrainingData:
     from structpose_ros.training.sources import FrameSource, SourceConfig
 
     return TrainingData(FrameSource(scene, SourceConfig(split="train", holdout="exclude")),
-                        config.input_size, progress=progress, keep_depth=config.needs_full_depth)
+                        config.input_size, progress=progress, keep_depth=config.needs_full_depth,
+                        extra_sizes=config.extra_input_sizes)
 
 
 def _data_for(config: TrainConfig, scene: Path, prepared: dict[Any, TrainingData],
               progress: bool) -> TrainingData:
     """The training frames ``config`` trains on, prepared once per input size and depth need."""
-    key = (config.input_size, config.needs_full_depth)
+    key = (config.input_size, config.needs_full_depth, config.extra_input_sizes)
     if key not in prepared:
         prepared[key] = _prepare(scene, config, progress)
     return prepared[key]

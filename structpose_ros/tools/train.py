@@ -276,7 +276,8 @@ def _train(args: argparse.Namespace, world: World) -> int:
         say(f"structpose train: {source.describe()}")
         say("configuration:\n" + config.describe())
         data = TrainingData(source, config.input_size, cache=config.cache_frames,
-                            progress=progress, keep_depth=config.needs_full_depth)
+                            progress=progress, keep_depth=config.needs_full_depth,
+                            extra_sizes=config.extra_input_sizes)
         say("\n".join(source.report_lines()))
         say(f"{len(data)} training frames; scene mean {list(data.stats.scene_mean)} m, "
             f"mean depth {data.stats.mean_depth:.3f} m; K at input size "

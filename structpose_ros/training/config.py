@@ -86,6 +86,14 @@ class TrainConfig:
     stage1_crop_width: int = 0
     stage1_crop_height: int = 0
     stage1_crop_share: float = 0.0
+    #: A resolution schedule: the first ``stage1_low_res_share`` of stage 1's epochs (in
+    #: [0, 1); 0: none) train on whole frames at ``stage1_low_res_width`` x
+    #: ``stage1_low_res_height`` input pixels (multiples of 8, smaller than the input size),
+    #: each prepared at that size with its own exact targets (and shifts scaled to it); the
+    #: rest of stage 1 and all of stage 2 at the input size. Not with crops.
+    stage1_low_res_width: int = 0
+    stage1_low_res_height: int = 0
+    stage1_low_res_share: float = 0.0
     #: Once stage 1 has run this share of its progress (in (0, 1); 1: never), the stem and
     #: layer1 stop training, their batch-norm statistics included, for the rest of stage 1
     #: and all of stage 2: a step skips their backward pass. One process only (not with
@@ -211,12 +219,28 @@ class TrainConfig:
             raise ConfigError(f"TrainConfig.stage1_warmup must be in [0, 1) and "
                               f"stage1_crop_share in [0, 1], got {self.stage1_warmup} and "
                               f"{self.stage1_crop_share}")
+        self._check_low_res()
         if not self.stage1_crop_share:
             return
         crop = (self.stage1_crop_width, self.stage1_crop_height)
         if any(c < 16 or c % 16 or c > full for c, full in zip(crop, self.input_size)):
             raise ConfigError(f"TrainConfig.stage1_crop_width/height must be multiples of 16 "
                               f"within the input size {self.input_size}, got {crop}")
+
+    def _check_low_res(self) -> None:
+        if not 0 <= self.stage1_low_res_share < 1:
+            raise ConfigError(f"TrainConfig.stage1_low_res_share must be in [0, 1), got "
+                              f"{self.stage1_low_res_share}")
+        if not self.stage1_low_res_share:
+            return
+        size = (self.stage1_low_res_width, self.stage1_low_res_height)
+        if any(c < 8 or c % 8 or c > full for c, full in zip(size, self.input_size)) \
+                or size == self.input_size:
+            raise ConfigError(f"TrainConfig.stage1_low_res_width/height must be multiples of "
+                              f"8 below the input size {self.input_size}, got {size}")
+        if self.stage1_crop_share:
+            raise ConfigError("TrainConfig: stage1_low_res_share and stage1_crop_share cannot "
+                              "both be set (crops of low-resolution frames are not defined)")
 
     def _check_ranges(self) -> None:
         if not 0 < self.freeze_early_share <= 1:
@@ -257,6 +281,19 @@ class TrainConfig:
     def input_size(self) -> tuple[int, int]:
         """(width, height) of the network input in pixels (``model``'s)."""
         return self.model.input_size
+
+    @property
+    def stage1_low_res_size(self) -> tuple[int, int] | None:
+        """(width, height) of stage 1's low-resolution epochs in pixels, or None."""
+        if not self.stage1_low_res_share:
+            return None
+        return (self.stage1_low_res_width, self.stage1_low_res_height)
+
+    @property
+    def extra_input_sizes(self) -> tuple[tuple[int, int], ...]:
+        """The other sizes training prepares its frames at (TrainingData's ``extra_sizes``)."""
+        size = self.stage1_low_res_size
+        return () if size is None else (size,)
 
     @property
     def needs_full_depth(self) -> bool:

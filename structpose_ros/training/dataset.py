@@ -24,6 +24,7 @@ samples is the view of a virtual camera displaced from the frame
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -154,11 +155,15 @@ class TrainingData:
 
     def __init__(self, source: FrameSource, input_size: tuple[int, int], cache: bool = True,
                  progress: bool = True, log: Callable[[str], None] = print,
-                 keep_depth: bool = False) -> None:
+                 keep_depth: bool = False, extra_sizes: tuple[tuple[int, int], ...] = ()
+                 ) -> None:
         self.source = source
         self.keep_depth = keep_depth
         self.input_size: tuple[int, int] = (int(input_size[0]), int(input_size[1]))
         self.cache = cache or not source.random_access
+        #: The frames prepared at other input sizes (:meth:`at_size`), when cached.
+        self._frames_at: dict[tuple[int, int], list[PreparedFrame]] = {
+            (int(w), int(h)): [] for w, h in extra_sizes if self.cache}
         acc = _StatisticsAccumulator()
         self.frames: list[PreparedFrame] = []
         names: list[str] = []
@@ -181,6 +186,8 @@ class TrainingData:
             poses.append(prepared.pose)
             if self.cache:
                 self.frames.append(prepared)
+            for size, frames in self._frames_at.items():
+                frames.append(prepare_frame(frame, size, keep_depth))
             bar.update()
         bar.close()
         if not names:
@@ -202,6 +209,30 @@ class TrainingData:
         if self.cache:
             return self.frames[i]
         return prepare_frame(self.source.get(i), self.input_size, self.keep_depth)
+
+    def at_size(self, input_size: tuple[int, int], progress: bool = False) -> TrainingData:
+        """The same frames prepared at another input size (statistics and names shared).
+
+        Cached frames come from the sizes given as ``extra_sizes`` (prepared in the same
+        pass over the source); another size reads the source once more.
+        """
+        size = (int(input_size[0]), int(input_size[1]))
+        if size == self.input_size:
+            return self
+        out = copy.copy(self)
+        out.input_size = size
+        out._frames_at = {}
+        if self.cache:
+            if size not in self._frames_at:
+                self._frames_at[size] = [
+                    prepare_frame(frame, size, self.keep_depth)
+                    for frame in tqdm(self.source, desc=f"preparing frames at {size[0]}x{size[1]}",
+                                      unit="frame", disable=not progress)]
+            out.frames = self._frames_at[size]
+            out.K_input = out.frames[0].K_input
+        elif self.K_input is not None:   # read again on each access at the new size
+            out.K_input = resize_intrinsics(self.K_input, self.input_size, size)
+        return out
 
 
 def shading_field(rng: np.random.Generator, width: int, height: int, strength: float
@@ -275,6 +306,9 @@ class GeometryDataset(torch.utils.data.Dataset):
         self.mean = np.asarray(data.stats.scene_mean, dtype=np.float32)
         self.mean_depth = np.float32(data.stats.mean_depth)
         shift = config.shift_max_px if (stage == 1 or config.shift_stage2) else 0
+        # Frames at another size than the network's (a resolution schedule) shift as far in
+        # the view, in whole cells.
+        shift = 8 * int(shift * data.input_size[0] / config.input_size[0] // 8)
         self.shifts = np.arange(-shift, shift + 1, 8)
         self.rotate = augment and stage == 1 and config.rotate_max_deg > 0
         self.novel_probability = 0.0 if not augment else (

@@ -540,8 +540,11 @@ class Trainer:
         cfg = self.config
         budget = cfg.stage1_time_budget_s if stage == 1 else cfg.stage2_time_budget_s
         schedule = cfg.stage1_schedule if stage == 1 else cfg.stage2_schedule
-        dataset = GeometryDataset(self.data, cfg, augment=True, stage=stage)
-        n, bs = len(dataset), cfg.batch_size
+        full_res = GeometryDataset(self.data, cfg, augment=True, stage=stage)
+        low_size = cfg.stage1_low_res_size if stage == 1 else None
+        low_res = None if low_size is None else GeometryDataset(
+            self.data.at_size(low_size, self.progress), cfg, augment=True, stage=stage)
+        n, bs = len(full_res), cfg.batch_size
         if stage == 2 and cfg.stage2_freeze_trunk:
             freeze_layers(net, TRUNK_MODULES)   # before DDP, which registers the rest
         model = self.stage_model(net)
@@ -559,6 +562,9 @@ class Trainer:
         total_steps = 0
         while epoch < epochs and not stop:
             t_epoch = time.perf_counter()
+            progress = max(epoch / max(epochs, 1), elapsed[stage] / budget if budget else 0.0)
+            dataset = full_res if low_res is None or progress >= cfg.stage1_low_res_share \
+                else low_res
             dataset.set_epoch(epoch)
             order = epoch_order(n, cfg.seed, stage, epoch)
             batches = [local_slice(self.world, order[i:i + bs].tolist())
