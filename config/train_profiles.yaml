@@ -49,6 +49,7 @@ paper:
   stage2_schedule: constant
   stage2_time_budget_s: 0.0
   stage2_freeze_trunk: false
+  stage2_hard_share: 1.0
   solver:
     name: robust
     iterations: 3
@@ -125,6 +126,7 @@ cpu:
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
   stage2_freeze_trunk: false
+  stage2_hard_share: 1.0
   solver:
     name: robust
     iterations: 3
@@ -201,6 +203,7 @@ demo:
   stage2_schedule: cosine
   stage2_time_budget_s: 0.0
   stage2_freeze_trunk: false
+  stage2_hard_share: 1.0
   solver:
     name: robust
     iterations: 3

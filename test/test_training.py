@@ -869,6 +869,34 @@ def test_frames_at_a_low_resolution_are_prepared_as_at_that_input_size_and_shift
     assert list(GeometryDataset(low, cfg).shifts) == [-8, 0, 8]
 
 
+def test_pose_epochs_after_the_first_train_on_the_frames_of_largest_pose_loss(scene, tmp_path):
+    with pytest.raises(tc.ConfigError, match=r"stage2_hard_share must be in \(0, 1\]"):
+        tc.profile("cpu").replace(stage2_hard_share=0.0)
+    cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=1, stage2_epochs=3,
+                                    stage2_hard_share=0.5, keep_checkpoints=0)
+    orders: list[tuple[int, list[int], list[int]]] = []
+
+    class Spy(Trainer):
+        def _epoch_order(self, stage, epoch, n):
+            order = super()._epoch_order(stage, epoch, n)
+            if stage == 2:
+                ranked = np.argsort(-self.frame_pose_loss, kind="stable")
+                orders.append((epoch, order.tolist(), ranked[:3].tolist()))
+            return order
+
+    data = _data(scene, cfg)
+    trainer = Spy(cfg, data, tmp_path / "run", progress=False, log=lambda m: None)
+    trainer.run()
+    assert len(data) == 6 and [len(order) for _, order, _ in orders] == [6, 3, 3]
+    for _, order, top in orders[1:]:
+        assert sorted(order) == sorted(top)   # the 3 of largest loss after the epoch before
+    assert np.isfinite(trainer.frame_pose_loss).all()   # epoch 1 trained on every frame
+    rows = __import__("csv").DictReader(open(tmp_path / "run" / "epochs.csv"))
+    assert [int(r["steps"]) for r in rows if r["stage"] == "2"] == [3, 1, 1]
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "stage2-epoch0003.pt").extra
+    np.testing.assert_array_equal(state["training"]["frame_pose_loss"], trainer.frame_pose_loss)
+
+
 def test_stage1_trains_on_low_resolution_frames_for_its_share_then_at_the_input_size(
         scene, tmp_path):
     cfg = tc.profile("cpu").replace(**TINY, stage1_epochs=4, stage2_epochs=1,

@@ -122,6 +122,11 @@ class TrainConfig:
     #: backward pass (2.3x the pose steps a second on 2 CPU cores; it cost near-path accuracy
     #: on the room and the real kitchen, so no profile sets it: README "How long to map").
     stage2_freeze_trunk: bool = False
+    #: Fewer pose steps on the more informative frames: the pose stage's first epoch trains
+    #: on every frame, each later one on this share (in (0, 1]; 1: every frame) of them whose
+    #: pose loss was largest when last trained on (frames not yet seen first). One process
+    #: only (not with ``--nproc``).
+    stage2_hard_share: float = 1.0
     # -- pose solver (stored in model.pt; structpose_ros/model/solver.py) ----------------
     #: The run-time solver stored in model.pt (structpose_ros.model.config.SolverConfig,
     #: which checks it; default DEFAULT_SOLVER): ``solver`` (its name: ``kabsch`` or
@@ -242,10 +247,19 @@ class TrainConfig:
             raise ConfigError("TrainConfig: stage1_low_res_share and stage1_crop_share cannot "
                               "both be set (crops of low-resolution frames are not defined)")
 
+    def _check_shares(self) -> None:
+        for name, one in (("freeze_early_share", "never freeze"),
+                          ("stage2_hard_share", "every frame")):
+            if not 0 < getattr(self, name) <= 1:
+                raise ConfigError(f"TrainConfig.{name} must be in (0, 1] (1: {one}), got "
+                                  f"{getattr(self, name)}")
+        for name in ("novel_view_probability", "novel_view_probability_stage2"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"TrainConfig.{name} must be in [0, 1], got "
+                                  f"{getattr(self, name)}")
+
     def _check_ranges(self) -> None:
-        if not 0 < self.freeze_early_share <= 1:
-            raise ConfigError(f"TrainConfig.freeze_early_share must be in (0, 1] (1: never "
-                              f"freeze), got {self.freeze_early_share}")
+        self._check_shares()
         positive = ("batch_size", "stage1_lr_step_epochs")
         for name in positive:
             if getattr(self, name) < 1:
@@ -261,10 +275,6 @@ class TrainConfig:
             self.view_distribution()
         except ValueError as err:
             raise ConfigError(f"TrainConfig: {err}") from None
-        for name in ("novel_view_probability", "novel_view_probability_stage2"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(f"TrainConfig.{name} must be in [0, 1], got "
-                                  f"{getattr(self, name)}")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")

@@ -306,8 +306,8 @@ class GeometryDataset(torch.utils.data.Dataset):
         self.mean = np.asarray(data.stats.scene_mean, dtype=np.float32)
         self.mean_depth = np.float32(data.stats.mean_depth)
         shift = config.shift_max_px if (stage == 1 or config.shift_stage2) else 0
-        # Frames at another size than the network's (a resolution schedule) shift as far in
-        # the view, in whole cells.
+        # Frames at another size than the network's (a resolution schedule) shift at most as
+        # far in the view, in whole cells of their own grid.
         shift = 8 * int(shift * data.input_size[0] / config.input_size[0] // 8)
         self.shifts = np.arange(-shift, shift + 1, 8)
         self.rotate = augment and stage == 1 and config.rotate_max_deg > 0

@@ -20,6 +20,7 @@ out with ``torch.where`` so that their NaN poses neither enter the loss nor its 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -55,12 +56,16 @@ def geometry_loss(scene_pred: torch.Tensor, prox_pred: torch.Tensor, prox_half_p
 
 @dataclass
 class PoseLoss:
-    """Stage-2 loss (mean over ``ok`` elements) and its parts; ``ok`` per element."""
+    """Stage-2 loss (mean over ``ok`` elements) and its parts; ``ok`` per element.
+
+    ``per_element`` (B,): each element's |R - R^|_1 + |T - T^|_1, detached, inf where not ok.
+    """
 
     total: torch.Tensor
     rotation: torch.Tensor
     translation: torch.Tensor
     ok: torch.Tensor
+    per_element: torch.Tensor
 
 
 def pose_loss(R: torch.Tensor, t: torch.Tensor, ok: torch.Tensor, pose_gt: torch.Tensor
@@ -79,4 +84,5 @@ def pose_loss(R: torch.Tensor, t: torch.Tensor, ok: torch.Tensor, pose_gt: torch
     dT = (t_safe - gt[:, :3, 3]).abs().sum(1)
     n = ok.sum().clamp_min(1).to(R.dtype)
     rot, trans = dR.sum() / n, dT.sum() / n
-    return PoseLoss(rot + trans, rot.detach(), trans.detach(), ok)
+    per = torch.where(ok, (dR + dT).detach(), torch.full_like(dR, math.inf))
+    return PoseLoss(rot + trans, rot.detach(), trans.detach(), ok, per)

@@ -82,9 +82,9 @@ RESUMABLE_CHANGES = ("workers", "keep_checkpoints")
 #: Settings that only stage 2 reads: they may also differ when resuming from a complete
 #: stage 1 (trying pose-stage settings on one geometry stage).
 STAGE2_FIELDS = ("stage2_epochs", "stage2_lr_weights", "stage2_lr_other", "stage2_schedule",
-                 "stage2_freeze_trunk", "novel_view_probability_stage2", "stage2_time_budget_s",
-                 "stage2_through_solver", "shift_stage2", "solver", "solver_iterations",
-                 "solver_scale_m", "solver_depth_prior")
+                 "stage2_freeze_trunk", "stage2_hard_share", "novel_view_probability_stage2",
+                 "stage2_time_budget_s", "stage2_through_solver", "shift_stage2", "solver",
+                 "solver_iterations", "solver_scale_m", "solver_depth_prior")
 
 
 class TrainingError(RuntimeError):
@@ -269,10 +269,11 @@ class Trainer:
         if tuple(data.input_size) != config.input_size:
             raise TrainingError(f"data prepared at {data.input_size}, config wants "
                                 f"{config.input_size}")
-        if config.freeze_early_share < 1 and self.world.size > 1:
-            raise TrainingError(f"TrainConfig.freeze_early_share ({config.freeze_early_share}) "
-                                f"trains in one process only, not on {self.world.size} ranks: "
-                                "leave it at 1 with --nproc")
+        for name in ("freeze_early_share", "stage2_hard_share"):
+            if getattr(config, name) < 1 and self.world.size > 1:
+                raise TrainingError(f"TrainConfig.{name} ({getattr(config, name)}) trains in "
+                                    f"one process only, not on {self.world.size} ranks: leave "
+                                    "it at 1 with --nproc")
         if config.batch_size % self.world.size:
             raise TrainingError(f"batch_size {config.batch_size} (the global batch) does not "
                                 f"split into {self.world.size} equal shares, one per rank")
@@ -290,6 +291,9 @@ class Trainer:
             self.log(f"training precision {self.precision} ({why})")
         self.scaler = torch.amp.GradScaler(self.device.type) \
             if self.precision == "float16" else None
+        #: Each frame's pose loss when the pose stage last trained on it (inf: not yet),
+        #: which ranks the frames of ``stage2_hard_share``'s epochs.
+        self.frame_pose_loss = np.full(len(data), np.inf)
         #: The map ``init_from`` updates (None: training from scratch).
         self.map_to_update = self._map_to_update(config.init_from) if config.init_from else None
 
@@ -376,7 +380,9 @@ class Trainer:
                  "grad_scaler": self.scaler.state_dict() if self.scaler else {},
                  "rng": rng_state(), "config": self.config.to_dict(),
                  "elapsed_s": {str(k): float(v) for k, v in elapsed.items()},
-                 "data": self.data.fingerprint, **self._summary()}
+                 "data": self.data.fingerprint,
+                 "frame_pose_loss": [float(v) for v in self.frame_pose_loss],
+                 **self._summary()}
         save_checkpoint(path, net, self.camera, extra={"training": state})
         keep = self.config.keep_checkpoints
         if keep:
@@ -414,6 +420,8 @@ class Trainer:
             raise TrainingError(problem)
         assert state is not None
         net.load_state_dict(state.pop("network"))
+        if "frame_pose_loss" in state:   # checkpoints before stage2_hard_share lack it
+            self.frame_pose_loss = np.asarray(state["frame_pose_loss"], dtype=np.float64)
         net.set_scene_statistics(*state.pop("scene_statistics_loaded"))
         if self.world.active:
             self.log(f"resumed on {self.world.size} ranks (from rank 0's checkpoint)")
@@ -548,11 +556,11 @@ class Trainer:
         if stage == 2 and cfg.stage2_freeze_trunk:
             freeze_layers(net, TRUNK_MODULES)   # before DDP, which registers the rest
         model = self.stage_model(net)
-        steps_per_epoch = max(1, n // bs)
+        steps_in = [max(1, self._epoch_size(stage, e, n) // bs) for e in range(epochs)]
         name = "geometry" if stage == 1 else "pose"
         # A time budget ends the stage before its (cap of) epochs: the bar counts its seconds.
-        bar = tqdm(total=budget or epochs * steps_per_epoch,
-                   initial=elapsed[stage] if budget else start * steps_per_epoch,
+        bar = tqdm(total=budget or sum(steps_in),
+                   initial=elapsed[stage] if budget else sum(steps_in[:start]),
                    desc=f"stage {stage} ({name})", unit="s" if budget else "step",
                    disable=not self.progress, dynamic_ncols=True,
                    bar_format=("{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}"
@@ -566,7 +574,8 @@ class Trainer:
             dataset = full_res if low_res is None or progress >= cfg.stage1_low_res_share \
                 else low_res
             dataset.set_epoch(epoch)
-            order = epoch_order(n, cfg.seed, stage, epoch)
+            order = self._epoch_order(stage, epoch, n)
+            steps_per_epoch = steps_in[epoch]
             batches = [local_slice(self.world, order[i:i + bs].tolist())
                        for i in range(0, steps_per_epoch * bs, bs)]
             loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches,
@@ -630,6 +639,27 @@ class Trainer:
         if epochs == 0 or start >= epochs:
             epochs_run[stage] = epoch
             self._save_epoch(net, opt, stage, epoch, True, elapsed, epochs_run)
+
+    def _epoch_order(self, stage: int, epoch: int, n: int) -> np.ndarray:
+        """The frames of an epoch in their order: all, or the hardest (``stage2_hard_share``).
+
+        The hardest are those of largest pose loss when last trained on, as the stage's
+        previous epochs left it; they keep the epoch's permuted order.
+        """
+        order = epoch_order(n, self.config.seed, stage, epoch)
+        keep = self._epoch_size(stage, epoch, n)
+        if keep == n:
+            return order
+        hardest = np.zeros(n, dtype=bool)
+        hardest[np.argsort(-self.frame_pose_loss, kind="stable")[:keep]] = True
+        return order[hardest[order]]
+
+    def _epoch_size(self, stage: int, epoch: int, n: int) -> int:
+        """How many of the ``n`` frames an epoch trains on (:meth:`_epoch_order`)."""
+        share = self.config.stage2_hard_share
+        if stage == 1 or epoch == 0 or share >= 1:
+            return n
+        return min(n, max(self.config.batch_size, math.ceil(share * n)))
 
     def _at_progress(self, net: StructPoseNet, stage: int, progress: float,
                      batch: dict[str, torch.Tensor], epoch: int, k: int
@@ -714,6 +744,8 @@ class Trainer:
         sol = align(out, solver=self.stage2_solver, inside=batch["inside8"])
         R, t, ok = sol.R, sol.t, sol.ok
         ploss = pose_loss(R, t, ok, batch["pose"])
+        self.frame_pose_loss[batch["index"].cpu().numpy()] = \
+            ploss.per_element.double().cpu().numpy()
         row = {"loss": float(ploss.total.detach()), "rotation_l1": float(ploss.rotation),
                "translation_l1": float(ploss.translation), "failed": float((~ok).sum())}
         # Every rank steps or none does (DDP's gradient averaging needs all of them).
