@@ -121,6 +121,17 @@ def freeze_layers(net: StructPoseNet, modules: tuple[str, ...] = FROZEN_MODULES)
             p.requires_grad_(False)
 
 
+def stage_progress(epoch: int, epoch_share: float, epochs: int, elapsed_s: float,
+                   budget_s: float) -> float:
+    """How far a stage has run (1: done): by its epochs, or by its time budget if further.
+
+    ``epoch_share``: the part of epoch ``epoch`` done. It drives the learning-rate schedule
+    and the stage's switches (``stage1_crop_share``, ``stage1_low_res_share``, ...).
+    """
+    progress = (epoch + epoch_share) / max(epochs, 1)
+    return max(progress, elapsed_s / budget_s) if budget_s else progress
+
+
 def lr_factor(schedule: str, progress: float, epoch: int, config: TrainConfig,
               epochs: int, warmup: float = 0.0) -> float:
     """Learning-rate multiplier at ``progress`` in [0, 1] of a stage (``epoch`` 0-based).
@@ -570,7 +581,7 @@ class Trainer:
         total_steps = 0
         while epoch < epochs and not stop:
             t_epoch = time.perf_counter()
-            progress = max(epoch / max(epochs, 1), elapsed[stage] / budget if budget else 0.0)
+            progress = stage_progress(epoch, 0.0, epochs, elapsed[stage], budget)
             dataset = full_res if low_res is None or progress >= cfg.stage1_low_res_share \
                 else low_res
             dataset.set_epoch(epoch)
@@ -589,9 +600,8 @@ class Trainer:
             t_last = t_epoch
             for k, batch in enumerate(loader):
                 data_wait = time.perf_counter() - t_last   # preparing this batch (augmenting)
-                progress = (epoch + k / steps_per_epoch) / max(epochs, 1)
-                if budget:
-                    progress = max(progress, elapsed[stage] / budget)
+                progress = stage_progress(epoch, k / steps_per_epoch, epochs, elapsed[stage],
+                                          budget)
                 factor = lr_factor(schedule, progress, epoch, cfg, epochs,
                                    cfg.stage1_warmup if stage == 1 else 0.0)
                 for group in opt.param_groups:
